@@ -1,0 +1,30 @@
+# The README's two commands: `make demo` (install everything, run the pipeline on the smoke
+# profile) and `make test` (the test suite). `.ci/run` calls `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: install demo test bench clean
+
+$(BIN)/dishctl: pyproject.toml constraints.txt
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first, pinned to the CPU build on disk, so the open range in pyproject.toml
+	# never pulls a CUDA build of several GB.
+	$(BIN)/pip install -q -c constraints.txt torch==2.13.0
+	$(BIN)/pip install -q -c constraints.txt -e '.[dev]'
+	touch $(BIN)/dishctl
+
+install: $(BIN)/dishctl
+
+demo: install
+	$(BIN)/dishctl pipeline --config configs/smoke.yaml --run smoke
+
+test: install
+	$(BIN)/python -m pytest -q
+
+bench: install
+	$(BIN)/python benchmarks/sim_throughput.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

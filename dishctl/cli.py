@@ -1,0 +1,391 @@
+"""The `dishctl` command line: parse, load the config, call the stage, print a rich summary.
+
+Every user mistake (a `DishError`) becomes one red line and a non-zero exit, never a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from dishctl.errors import DishError, NotBuiltError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="DISH (Ha, Park et al., ICRA 2021) as staged, reproducible CLI invocations. "
+    "Stages: imitate -> collect-rollouts -> fit-latent -> evaluate / navigate; `pipeline` runs the L-iteration loop.",
+)
+artifacts_app = typer.Typer(no_args_is_help=True, help="List, inspect and verify artifacts.")
+app.add_typer(artifacts_app, name="artifacts")
+
+out = Console()
+err = Console(stderr=True)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+# Options shared by every stage command.
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default configs/humanoid.yaml).")
+RunOpt = typer.Option(None, "--run", help="Run name: artifacts go to <artifact_root>/<run>/iter-<l>/<stage>.")
+IterOpt = typer.Option(1, "--iter", min=1, help="DISH iteration l (1 = no internal model yet).")
+SeedOpt = typer.Option(None, "--seed", help="Override the config's seed.")
+SetOpt = typer.Option(None, "--set", help="Override any config field: --set ppo.batch_size=1024 (repeatable).")
+ForceOpt = typer.Option(False, "--force", help="Overwrite a finished artifact.")
+DeviceOpt = typer.Option(None, "--device", help="Torch device for learning: cpu, cuda or auto.")
+RootOpt = typer.Option(None, "--artifacts", help="Artifact root (default from config, 'artifacts').")
+
+
+def _fail(exc: DishError) -> None:
+    err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=getattr(exc, "exit_code", 2))
+
+
+def _guard(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except DishError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted[/]: finished work is kept; rerun the same command to resume")
+        raise typer.Exit(code=130)
+
+
+def default_config_path() -> Path:
+    here = Path("configs/humanoid.yaml")
+    return here if here.is_file() else REPO_ROOT / "configs" / "humanoid.yaml"
+
+
+def load_run_config(config: Optional[Path], run: Optional[str], seed: Optional[int],
+                    sets: Optional[list[str]], device: Optional[str] = None, root: Optional[Path] = None):
+    from dishctl.config import load_run_config as _load
+
+    overrides = list(sets or [])
+    if run is not None:
+        overrides.append(f"run={run}")
+    if seed is not None:
+        overrides.append(f"seed={seed}")
+    if device is not None:
+        overrides.append(f"device={device}")
+    if root is not None:
+        overrides.append(f"artifact_root={root}")
+    return _load(config if config is not None else default_config_path(), overrides)
+
+
+class RichProgress:
+    """Adapter from the library's `progress(done, total, description, **info)` to a rich bar."""
+
+    def __init__(self) -> None:
+        self.bar = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+            console=err, transient=False,
+        )
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> "RichProgress":
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *a: Any) -> None:
+        self.bar.__exit__(*a)
+
+    def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:
+        desc = description or "working"
+        text = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
+        if desc not in self.tasks:
+            self.tasks[desc] = self.bar.add_task(desc, total=total, info=text)
+        self.bar.update(self.tasks[desc], completed=done, total=total, info=text)
+
+
+def _stage_module(name: str):
+    try:
+        return importlib.import_module(f"stages.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("stages"):
+            raise NotBuiltError(f"stage {name!r} is not built yet") from None
+        raise
+
+
+def _print_result(command: str, res: Any) -> None:
+    art = res.artifact
+    if res.up_to_date:
+        out.print(f"[green]up to date[/]: {art.id} (config and inputs unchanged; --force to rerun)")
+    else:
+        out.print(f"[green]done[/]: {art.id}")
+    metrics = art.metrics
+    if metrics:
+        t = Table(title=f"{command} metrics", show_header=True)
+        t.add_column("metric")
+        t.add_column("value", justify="right")
+        for k, v in _flatten(metrics).items():
+            t.add_row(k, f"{v:.6g}" if isinstance(v, float) else str(v))
+        out.print(t)
+    for line in res.summary.get("lines", []):
+        out.print(line)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "", limit: int = 60) -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            flat.update(_flatten(v, key + "."))
+        elif isinstance(v, list) and len(v) > 8:
+            flat[key] = f"[{len(v)} values]"
+        else:
+            flat[key] = v
+        if len(flat) >= limit:
+            break
+    return flat
+
+
+def _run_stage(command: str, module: str, config, run, iteration, seed, sets, force, device, root, **opts):
+    from dishctl.store import ArtifactStore
+
+    def go():
+        cfg = load_run_config(config, run, seed, sets, device, root)
+        store = ArtifactStore(cfg.artifact_root)
+        mod = _stage_module(module)
+        with RichProgress() as progress:
+            res = mod.run(cfg, store, iteration=iteration, force=force, progress=progress, **opts)
+        _print_result(command, res)
+        return res
+
+    return _guard(go)
+
+
+@app.command()
+def imitate(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+    init: Optional[str] = typer.Option(None, "--init", help="Warm start: deepmimic:<name> or an imitate artifact id."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an interrupted run from its last checkpoint."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="Sampling backend: local or ray."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --backend ray)."),
+) -> None:
+    """Train the command-conditioned low-level policy pi(a|s,h) with multi-task PPO (paper Sec. 3.3)."""
+    _run_stage("imitate", "imitate", config, run, iteration, seed, sets, force, device, root,
+               init=init, resume=resume, backend=backend, ray_address=ray_address)
+
+
+@app.command("collect-rollouts")
+def collect_rollouts(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+    policy: Optional[str] = typer.Option(None, "--policy", help="Imitate artifact id (default: this run's iteration)."),
+) -> None:
+    """Run the low-level policy under random commands h and write the rollout HDF5 the model trains on."""
+    _run_stage("collect-rollouts", "collect_rollouts", config, run, iteration, seed, sets, force, device, root,
+               policy=policy)
+
+
+@app.command("fit-latent")
+def fit_latent(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+    model: str = typer.Option("dish", "--model", help="dish (APIAE) or a baseline: sas, shs, zaz."),
+    rollouts: Optional[str] = typer.Option(None, "--rollouts", help="collect-rollouts artifact id (default: this iteration's)."),
+) -> None:
+    """Fit the internal model (APIAE latent SDE, or an ablation baseline) on collected rollouts."""
+    _run_stage("fit-latent", "fit_latent", config, run, iteration, seed, sets, force, device, root,
+               model=model, rollouts=rollouts)
+
+
+@app.command()
+def evaluate(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Trajectory following with the hierarchical controller: Table Comp1 / Comp2 for every model."""
+    _run_stage("evaluate", "evaluate", config, run, iteration, seed, sets, force, device, root)
+
+
+@app.command()
+def navigate(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+    map_: str = typer.Option("bugtrap", "--map", help="Map YAML; bare names resolve against configs/maps/."),
+    planner: str = typer.Option("particle", "--planner", help="particle (Algorithm 1) or greedy (one-step horizon)."),
+    model: str = typer.Option("dish", "--model", help="Internal model to plan with: dish, sas, shs, zaz."),
+    video: Optional[Path] = typer.Option(None, "--video", help="Also render an mp4 with pybullet's camera."),
+) -> None:
+    """Navigate a map (bug trap, clutter) by planning commands in latent space; no retraining."""
+    _run_stage("navigate", "navigate", config, run, iteration, seed, sets, force, device, root,
+               map_name=map_, planner=planner, model=model, video=video)
+
+
+@app.command()
+def pipeline(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt,
+    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
+    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
+    iterations: Optional[int] = typer.Option(None, "--iterations", "-L", min=1, help="L (default from config)."),
+) -> None:
+    """Run the L-iteration DISH loop (Algorithm 2) as the same stage calls, resuming finished stages."""
+    from dishctl.store import ArtifactStore
+    from stages.pipeline import run_pipeline
+
+    def go():
+        cfg = load_run_config(config, run, seed, sets, device, root)
+        if iterations is not None:
+            cfg = cfg.model_copy(update={"iterations": iterations})
+        store = ArtifactStore(cfg.artifact_root)
+
+        def announce(step: str, res: Any) -> None:
+            _print_result(step, res)
+
+        with RichProgress() as progress:
+            run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
+                         on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))
+
+    _guard(go)
+
+
+@app.command()
+def play(
+    policy: str = typer.Option("deepmimic:humanoid3d_walk", "--policy", help="deepmimic:<name> or an imitate artifact id."),
+    clip: Optional[str] = typer.Option(None, "--clip", help="Clip name or path to imitate (e.g. humanoid3d_walk)."),
+    task: Optional[str] = typer.Option(None, "--task", help="left, straight or right (the config's walker clips)."),
+    command: Optional[float] = typer.Option(None, "--command", help="Command h (default w^T t)."),
+    episodes: int = typer.Option(10, "--episodes", min=1),
+    seconds: float = typer.Option(20.0, "--seconds", min=0.1),
+    seed: int = typer.Option(0, "--seed"),
+    as_json: bool = typer.Option(False, "--json", help="Print per-episode results as JSON."),
+    video: Optional[Path] = typer.Option(None, "--video", help="Render the first episode to an mp4."),
+    config: Optional[Path] = ConfigOpt, sets: Optional[list[str]] = SetOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Run a policy on the physics humanoid and report survival, imitation reward and distance."""
+
+    def go():
+        cfg = load_run_config(config, None, None, sets, None, root)
+        mod = _stage_module("play")
+        rows = mod.run(cfg, policy=policy, clip=clip, task=task, command=command, episodes=episodes,
+                       seconds=seconds, seed=seed, video=video)
+        if as_json:
+            sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+            return
+        t = Table(title=f"play {policy}")
+        keys = list(rows[0].keys()) if rows else []
+        for k in keys:
+            t.add_column(k, justify="right")
+        for r in rows:
+            t.add_row(*[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k in keys])
+        out.print(t)
+
+    _guard(go)
+
+
+@artifacts_app.command("ls")
+def artifacts_ls(
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+    run: Optional[str] = typer.Option(None, "--run", help="Only this run."),
+) -> None:
+    """List artifacts: complete ones with their key metrics, unfinished ones as 'partial'."""
+    from dishctl.store import ArtifactStore
+
+    def go():
+        store = ArtifactStore(root if root is not None else _root_from_config(config))
+        t = Table(title=f"artifacts in {store.root}")
+        for col in ("id", "status", "finished", "config", "metrics"):
+            t.add_column(col)
+        for aid, status, art in store.list():
+            if run and not aid.startswith(run + "/"):
+                continue
+            if art is None:
+                t.add_row(aid, "[yellow]partial[/]", "", "", "")
+                continue
+            m = _flatten(art.metrics)
+            ms = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in list(m.items())[:4])
+            t.add_row(aid, "[green]complete[/]", art.manifest.get("finished", ""), art.manifest["config_hash"][:10], ms)
+        out.print(t)
+
+    _guard(go)
+
+
+@artifacts_app.command("show")
+def artifacts_show(
+    artifact_id: str = typer.Argument(..., help="Artifact id <run>/iter-<l>/<stage>[-variant]."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Show an artifact's manifest (inputs, files, provenance) and metrics as tables."""
+    from dishctl.store import ArtifactStore
+
+    def go():
+        store = ArtifactStore(root if root is not None else _root_from_config(config))
+        art = store.get(artifact_id)
+        m = art.manifest
+        t = Table(title=f"artifact {art.id}", show_header=False)
+        for k in ("stage", "variant", "iteration", "seed", "config_hash", "dishctl_version", "git_commit", "started", "finished"):
+            t.add_row(k, str(m.get(k)))
+        for inp in m.get("inputs", []):
+            t.add_row("input", f"{inp['id']} ({inp['digest'][:12]})")
+        out.print(t)
+        f = Table(title="files")
+        f.add_column("file")
+        f.add_column("bytes", justify="right")
+        f.add_column("sha256")
+        for name, meta in m.get("files", {}).items():
+            f.add_row(name, str(meta["bytes"]), meta["sha256"][:16])
+        out.print(f)
+        if m.get("metrics"):
+            mt = Table(title="metrics")
+            mt.add_column("metric")
+            mt.add_column("value", justify="right")
+            for k, v in _flatten(m["metrics"], limit=400).items():
+                mt.add_row(k, f"{v:.6g}" if isinstance(v, float) else str(v))
+            out.print(mt)
+
+    _guard(go)
+
+
+@artifacts_app.command("verify")
+def artifacts_verify(
+    artifact_id: Optional[str] = typer.Argument(None, help="One artifact id (default: all)."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Re-hash every payload file and report corruption; exits 1 if anything is wrong."""
+    from dishctl.store import ArtifactStore
+
+    def go():
+        store = ArtifactStore(root if root is not None else _root_from_config(config))
+        bad = 0
+        results = store.verify(artifact_id)
+        for aid, problems in results:
+            if problems:
+                bad += 1
+                for p in problems:
+                    err.print(f"[bold red]corrupt[/]: {aid}: {p}", highlight=False)
+            else:
+                out.print(f"[green]ok[/]: {aid}")
+        out.print(f"{len(results)} artifacts checked, {bad} corrupt")
+        if bad:
+            raise typer.Exit(code=1)
+
+    _guard(go)
+
+
+def _root_from_config(config: Optional[Path]) -> Path:
+    if config is None:
+        return Path("artifacts")
+    return Path(load_run_config(config, None, None, None).artifact_root)
+
+
+def main() -> None:  # pragma: no cover - console entry
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

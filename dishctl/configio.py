@@ -1,0 +1,116 @@
+"""Loading typed configs from YAML with command-line overrides, and hashing them.
+
+Every error names the file and the field at fault (`ConfigError`), so the CLI prints one line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from dishctl.errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping with the safe loader (loading a config never runs code)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{p}{where}: malformed YAML: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: top level must be a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (['a','b','c'], value parsed as YAML scalar/list)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+    key, raw = item.split("=", 1)
+    parts = [k for k in key.strip().split(".") if k]
+    if not parts:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() != "" else ""
+    except yaml.YAMLError:
+        value = raw
+    return parts, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply `--set dotted.key=value` overrides to a nested dict (copy)."""
+    out = json.loads(json.dumps(data, default=str))
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = out
+        for k in parts[:-1]:
+            nxt = node.get(k)
+            if nxt is None:
+                nxt = {}
+                node[k] = nxt
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {item!r}: {k!r} is not a section")
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def _format_validation(source: str, exc: ValidationError) -> str:
+    errs = exc.errors()
+    first = errs[0]
+    loc = ".".join(str(x) for x in first.get("loc", ())) or "(top level)"
+    kind = first.get("type", "")
+    if kind == "extra_forbidden":
+        msg = "unknown field"
+    else:
+        msg = first.get("msg", "invalid value")
+        if "input" in first and kind not in ("missing",):
+            inp = first["input"]
+            if not isinstance(inp, (dict, list)):
+                msg += f" (got {inp!r})"
+    more = f" (+{len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{source}: field '{loc}': {msg}{more}"
+
+
+def build_model(model: type[M], data: dict[str, Any], source: str) -> M:
+    """Validate `data` against `model`; a failure becomes one `ConfigError` line."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(source, exc)) from None
+
+
+def load_config(model: type[M], path: str | Path | None, overrides: list[str] | None = None) -> M:
+    """Load `model` from YAML file `path` (None: all defaults), then apply overrides."""
+    data = read_yaml(path) if path is not None else {}
+    source = str(path) if path is not None else "defaults"
+    if overrides:
+        data = apply_overrides(data, overrides)
+        source += " + --set " + " ".join(overrides)
+    return build_model(model, data, source)
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def config_hash(obj: Any) -> str:
+    """sha256 of the canonical JSON of a config (or any JSON-able value)."""
+    if isinstance(obj, BaseModel):
+        obj = obj.model_dump(mode="json")
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()

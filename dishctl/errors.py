@@ -1,0 +1,32 @@
+"""Typed errors. The CLI turns any `DishError` into one red line and a non-zero exit.
+
+Every message names the file, field or artifact at fault, so a user can act on it.
+"""
+
+
+class DishError(Exception):
+    """Base class of every error a user can cause (bad input, missing artifact, ...)."""
+
+    exit_code = 2
+
+
+class ConfigError(DishError):
+    """A config file or override is missing, malformed, has an unknown key or a bad value."""
+
+
+class ArtifactError(DishError):
+    """An artifact does not exist, is incomplete, corrupt, or of the wrong kind."""
+
+
+class SchemaError(DishError):
+    """A data file has an unknown / newer schema version or a wrong layout."""
+
+
+class DataError(DishError):
+    """Data content is unusable (NaNs, empty, shape mismatch); the message says where."""
+
+
+class NotBuiltError(DishError):
+    """A stage or option whose machinery does not exist yet."""
+
+    exit_code = 3

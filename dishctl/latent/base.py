@@ -1,0 +1,66 @@
+"""The interface every internal model offers the planner (DISH, the baselines, analytic models).
+
+A model lives in its own *state* space (the latent z for DISH/zaz', the features for sas'/shs',
+the planar pose for an analytic unicycle). The planner only needs to sample initial particles from
+recent observations, step them under a control plus standard-normal noise, and read the root's
+planar motion, so this is all the interface asks for.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+class InternalModel(nn.Module):
+    """Abstract internal model.
+
+    Attributes:
+        kind: 'dish' | 'sas' | 'shs' | 'zaz' | an analytic name.
+        control: 'h' (searches the command) or 'a' (searches the 36-D action).
+        n_u: dimension of the searched control.
+        n_state: dimension of the model state.
+        n_noise: dimension of the standard-normal process noise `dw` taken by `step`.
+        n_x: dimension of the raw features the model reads.
+        dt: model time step in seconds (0.1 in the paper).
+    """
+
+    kind: str = "abstract"
+    control: str = "h"
+    n_u: int = 1
+    n_state: int = 0
+    n_noise: int = 0
+    n_x: int = 0
+    dt: float = 0.1
+
+    def initial_state(
+        self, x_hist: torch.Tensor, n: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Sample `n` particles of the state given raw features `x_hist` (T, n_x) of the last T
+        model steps (oldest first). Returns (n, n_state)."""
+        raise NotImplementedError
+
+    def step(
+        self, state: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """One model step of `dt`: state (N, n_state), control u (N, n_u), noise (N, n_noise)
+        standard normal or None (deterministic mean step). Returns (N, n_state)."""
+        raise NotImplementedError
+
+    def root_motion(self, state: torch.Tensor) -> torch.Tensor:
+        """(N, n_state) -> (N, 3): forward velocity [m/s], leftward velocity [m/s], yaw rate
+        [rad/s] of the root in its heading frame (left turn = positive yaw rate)."""
+        raise NotImplementedError
+
+    def decode(self, state: torch.Tensor) -> torch.Tensor:
+        """(N, n_state) -> (N, n_x) raw (de-normalised) feature means."""
+        raise NotImplementedError
+
+    def save(self, path: str | Path) -> None:
+        raise NotImplementedError
+
+    @classmethod
+    def load(cls, path: str | Path) -> "InternalModel":
+        raise NotImplementedError

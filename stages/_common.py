@@ -1,0 +1,39 @@
+"""What every stage shares: its result type, the progress callback, and the standard preamble."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore
+
+
+class Progress(Protocol):
+    """Progress callback: `progress(done, total, description, **info)`; total may be None."""
+
+    def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None: ...
+
+
+def no_progress(done: float, total: float | None, description: str = "", **info: Any) -> None:
+    return None
+
+
+@dataclass
+class StageResult:
+    """What a stage returns: the artifact, and whether it was already up to date."""
+
+    artifact: Artifact
+    up_to_date: bool = False
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def reuse_or_none(store: ArtifactStore, key: ArtifactKey, stage_cfg: Any, inputs: list[Artifact],
+                  force: bool) -> StageResult | None:
+    """The 'up to date' short cut: same config and same inputs -> do nothing."""
+    if force:
+        return None
+    done = store.up_to_date(key, stage_cfg, inputs)
+    return StageResult(done, up_to_date=True) if done is not None else None
+
+
+ProgressFn = Callable[..., None]

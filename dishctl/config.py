@@ -1,0 +1,84 @@
+"""The whole run's config: one pydantic model composed of each subpackage's section.
+
+YAML layout (every section optional; defaults are the paper's values)::
+
+    run: paper              # artifacts go to <artifact_root>/<run>/iter-<l>/<stage>
+    artifact_root: artifacts
+    seed: 0                 # the one seed; stages derive theirs from it
+    iterations: 1           # L of Algorithm 2 (1 = DISH, 2 = DISH+)
+    device: cpu             # torch device of every learning computation: cpu | cuda | auto
+    env:        {...}       # dishctl.sim.config.EnvConfig
+    imitate:    {...}       # dishctl.rl.config.ImitateConfig (ppo, sampler, network, ...)
+    collect:    {...}       # dishctl.latent.config.CollectConfig
+    fit_latent: {...}       # dishctl.latent.config.FitLatentConfig (apiae, baseline, ...)
+    evaluate:   {...}       # dishctl.planning.config.EvaluateConfig (planner, controller)
+    navigate:   {...}       # dishctl.planning.config.NavigateConfig (planner, controller)
+    pipeline:   {...}       # which models and maps `dishctl pipeline` runs
+
+Override any field from the CLI with `--set imitate.ppo.batch_size=1024`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from dishctl._base import StrictModel
+from dishctl.configio import load_config
+from dishctl.latent.config import CollectConfig, FitLatentConfig
+from dishctl.planning.config import EvaluateConfig, NavigateConfig
+from dishctl.rl.config import ImitateConfig
+from dishctl.sim.config import EnvConfig
+
+
+class PipelineConfig(StrictModel):
+    """What `dishctl pipeline` runs after the imitate -> collect -> fit loop."""
+
+    models: list[Literal["dish", "sas", "shs", "zaz"]] = Field(
+        default_factory=lambda: ["dish"], description="Internal models fitted at every iteration."
+    )
+    evaluate: bool = Field(True, description="Run `evaluate` on the last iteration.")
+    maps: list[str] = Field(default_factory=lambda: ["bugtrap", "cluttered"],
+                            description="Maps `navigate` runs on the last iteration.")
+
+
+class RunConfig(StrictModel):
+    """One DISH run: shared settings plus one section per stage."""
+
+    run: str = Field("default", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="Run name (folder under artifact_root).")
+    artifact_root: Path = Field(Path("artifacts"), description="Root folder of the artifact store.")
+    seed: int = Field(0, ge=0, description="The run's one seed; every stage derives its seed from it.")
+    iterations: int = Field(1, ge=1, le=10, description="L of Algorithm 2 (1 = DISH, 2 = DISH+).")
+    device: Literal["cpu", "cuda", "auto"] = Field("cpu", description="Torch device for learning and planning.")
+    env: EnvConfig = Field(default_factory=EnvConfig, description="The humanoid imitation environment.")
+    imitate: ImitateConfig = Field(default_factory=ImitateConfig, description="Low-level policy training (PPO).")
+    collect: CollectConfig = Field(default_factory=CollectConfig, description="Rollout collection under random h.")
+    fit_latent: FitLatentConfig = Field(default_factory=FitLatentConfig, description="Internal-model fitting.")
+    evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig, description="Trajectory-following evaluation.")
+    navigate: NavigateConfig = Field(default_factory=NavigateConfig, description="Navigation with the planner.")
+    pipeline: PipelineConfig = Field(default_factory=PipelineConfig, description="What `pipeline` runs.")
+
+    def torch_device(self) -> str:
+        """The resolved torch device ('auto' -> cuda when present)."""
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def stage_seed(self, stage: str, iteration: int) -> int:
+        """A distinct, reproducible seed per (stage, iteration) derived from the run's seed."""
+        import zlib
+
+        return (self.seed * 1_000_003 + zlib.crc32(f"{stage}:{iteration}".encode())) % (2**31 - 1)
+
+
+def load_run_config(path: str | Path | None, overrides: list[str] | None = None) -> RunConfig:
+    """Load a `RunConfig` from YAML plus `--set` overrides (`ConfigError` names file and field)."""
+    return load_config(RunConfig, path, overrides)
+
+
+def section_dump(model: Any) -> dict[str, Any]:
+    return model.model_dump(mode="json")

@@ -1,0 +1,56 @@
+"""`dishctl pipeline`: the L-iteration DISH loop (paper Algorithm 2) as the same stage calls.
+
+    for l in 1..L:  imitate(l) -> collect-rollouts(l) -> fit-latent(l, model) for each model
+    then:           evaluate(L), navigate(L, map) for each map
+
+Each stage is skipped as "up to date" when its artifact exists with the same config and inputs,
+so rerunning the pipeline after an interruption resumes where it stopped. A stage that is not
+built yet stops the pipeline with its own message and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Callable
+
+from dishctl.errors import NotBuiltError
+from stages._common import StageResult, no_progress
+
+
+def _stage(name: str):
+    try:
+        return importlib.import_module(f"stages.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("stages"):
+            raise NotBuiltError(f"pipeline stopped: stage {name!r} is not built yet") from None
+        raise
+
+
+def planned_steps(cfg: Any) -> list[tuple[str, str, int, dict[str, Any]]]:
+    """(label, stage module, iteration, options) in the order the pipeline runs them."""
+    steps: list[tuple[str, str, int, dict[str, Any]]] = []
+    L = cfg.iterations
+    for l in range(1, L + 1):
+        steps.append((f"imitate (iter {l})", "imitate", l, {}))
+        steps.append((f"collect-rollouts (iter {l})", "collect_rollouts", l, {}))
+        for m in cfg.pipeline.models:
+            steps.append((f"fit-latent {m} (iter {l})", "fit_latent", l, {"model": m}))
+    if cfg.pipeline.evaluate:
+        steps.append((f"evaluate (iter {L})", "evaluate", L, {}))
+    for mp in cfg.pipeline.maps:
+        steps.append((f"navigate {mp} (iter {L})", "navigate", L, {"map_name": mp}))
+    return steps
+
+
+def run_pipeline(cfg: Any, store: Any, *, force: bool = False, progress=no_progress,
+                 on_stage: Callable[[str, StageResult], None] | None = None,
+                 on_start: Callable[[str], None] | None = None) -> list[StageResult]:
+    results = []
+    for label, module, l, opts in planned_steps(cfg):
+        if on_start:
+            on_start(label)
+        res = _stage(module).run(cfg, store, iteration=l, force=force, progress=progress, **opts)
+        results.append(res)
+        if on_stage:
+            on_stage(label, res)
+    return results

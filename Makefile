@@ -8,7 +8,6 @@ BIN := $(VENV)/bin
 
 $(BIN)/dishctl: pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned to the CPU build on disk, so the open range in pyproject.toml
 	# never pulls a CUDA build of several GB.
 	$(BIN)/pip install -q -c constraints.txt torch==2.13.0

@@ -1,0 +1,342 @@
+"""`HumanoidImitationEnv`: the DeepMimic humanoid imitating a task's clip in pybullet (gymnasium API).
+
+One control step (1/control_hz s): the 36-D action a (raw DeepMimic PD targets, layout.py) becomes
+stable-PD targets for the 12 actuated joints, driven by pybullet's C++ STABLE_PD_CONTROL (the
+stablePD plugin, a port of DeepMimic's cImpPDController) with DeepMimic's gains and torque limits.
+pybullet computes that torque from the state at the moment the command arrives and applies it for
+one stepSimulation call only, so the command is re-sent every PD period: pd_hz = physics_hz by
+default (as pybullet's port, every 1/240 s step); a lower pd_hz holds each torque over
+physics_hz/pd_hz Bullet steps (numSubSteps) for speed. After the physics_hz/control_hz steps, the
+197-D state s, the fall check (ground contact of a body in `fall_contact_bodies`), obstacle
+collisions and the imitation reward against the task's own reference at the new time are computed
+once. Ground: pybullet's `plane_implicit.urdf` turned y-up, friction 0.9, gravity -9.8 y,
+10 solver iterations, as pybullet's DeepMimic port.
+
+Faithfulness check (DeepMimic's own humanoid3d_walk policy, converted by dishctl.rl.deepmimic):
+from the same start phases it walks ~17.4 m in 20 s with the port's mean reward ~0.60 and falls
+from the same phases at the same moments as in pybullet's port stepped at 8 substeps.
+
+Cost (profile of one control step, DeepMimic walk, 240 Hz): ~1/3 Bullet stepping, ~1/3 the C++
+stable PD (as expensive as a physics step, and unavoidable per physics step for a faithful PD),
+~1/3 this module's Python (one batched getLinkStates, joint states, contacts, numpy state and
+reward). The reference needs no pybullet call (precomputed FK, kinematics.ReferenceMotion).
+
+reset(seed, options) options (all optional):
+    'task': int task id t (default: uniform over tasks), 'h': command (n_h,) (default task_h[t]),
+    'phase': start phase in [0, 1) of the clip (default: uniform if random_phase_init else 0),
+    'planar_pose': (X, Y, yaw) where to put the root at reset; the reference is moved with it.
+info: 'task', 'h', 'time' (s since reset), 'phase', 'features' (n_x,) float32, 'planar_pose' (3,)
+(X, Y, yaw) of the root link, 'reward_terms' {root, pose, vel, ee, com}, 'fell', 'collision'.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as pb
+
+from dishctl.errors import ConfigError
+from dishctl.sim import layout
+from dishctl.sim._quat import quat_from_axis_angle
+from dishctl.sim.clips import CycleTransform
+from dishctl.sim.config import EnvConfig
+from dishctl.sim.features import FEATURE_SETS, planar_pose
+from dishctl.sim.kinematics import (
+    ReferenceMotion,
+    build_state,
+    ee_relative,
+    link_masses,
+    load_humanoid,
+    placement_for,
+    set_pose,
+)
+from dishctl.sim.reward import deepmimic_reward, dish_reward
+
+ENV_ID = "dish/HumanoidImitation-v0"
+_JOINTS = layout.JOINT_INDICES.tolist()
+_EE = layout.END_EFFECTORS
+# For each joint: (is spherical, index among the spherical / revolute joints).
+_TARGET_ORDER = [
+    (True, int(np.flatnonzero(layout.SPHERICAL == k)[0])) if k in layout.SPHERICAL
+    else (False, int(np.flatnonzero(layout.REVOLUTE == k)[0]))
+    for k in range(12)
+]  # fmt: skip
+
+
+class HumanoidImitationEnv(gym.Env):
+    """Multi-task DeepMimic imitation environment; see the module docstring for the protocol."""
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
+
+    def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None):
+        if config is None:
+            config = EnvConfig()
+        elif isinstance(config, dict):
+            config = EnvConfig(**config)
+        if render_mode not in (None, "rgb_array", "human"):
+            raise ConfigError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+        self.config = config
+        self.render_mode = render_mode
+        self.metadata = dict(self.metadata, render_fps=config.control_hz)
+        self.dt = 1.0 / config.control_hz
+        self.n_substeps = config.substeps
+        self.n_pd_steps = config.pd_steps
+        self.max_steps = int(round(config.episode_seconds * config.control_hz))
+        self._feature_idx = FEATURE_SETS[config.features]
+
+        self.client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
+        c = self.client
+        pb.setGravity(0, -9.8, 0, physicsClientId=c)
+        pb.setPhysicsEngineParameter(numSolverIterations=config.solver_iterations, physicsClientId=c)
+        # Each stepSimulation call advances one PD period of physics_hz/pd_hz Bullet steps; applied
+        # torques persist over the internal steps and are cleared after the call.
+        pd_hz = config.pd_hz or config.physics_hz
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=1.0 / pd_hz, numSubSteps=config.physics_hz // pd_hz, physicsClientId=c
+        )
+        import pybullet_data
+
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        z2y = pb.getQuaternionFromEuler([-math.pi * 0.5, 0, 0])
+        self.plane = pb.loadURDF("plane_implicit.urdf", [0, 0, 0], z2y, useMaximalCoordinates=True, physicsClientId=c)
+        pb.changeDynamics(self.plane, -1, lateralFriction=config.friction, physicsClientId=c)
+        if render_mode == "human":
+            pb.configureDebugVisualizer(pb.COV_ENABLE_Y_AXIS_UP, 1, physicsClientId=c)
+        self.humanoid = load_humanoid(c, self_collision=config.self_collision, friction=config.friction)
+        self.masses = link_masses(c, self.humanoid)  # (16,) base + links
+        self._mass_links = self.masses[1:] / self.masses.sum()
+        self._mass_base = self.masses[0] / self.masses.sum()
+
+        self.references = [
+            ReferenceMotion(p, grid_per_frame=config.reference_grid_per_frame, loop_heading=config.loop_heading)
+            for p in config.clips
+        ]
+        self._fall_links = frozenset(config.fall_contact_bodies)
+        self._obstacles: set[int] = set()
+
+        # Constant arguments of the stable-PD call.
+        self._pd_kp = layout.KP.tolist()
+        self._pd_kd = layout.KD.tolist()
+        self._pd_force = [[f] * (3 if d == 4 else 1) for f, d in zip(layout.MAX_FORCE, layout.JOINT_DOFS)]
+        self._pd_vel = [[0.0] * (3 if d == 4 else 1) for d in layout.JOINT_DOFS]
+
+        self.action_space = gym.spaces.Box(
+            low=layout.ACTION_LOW.astype(np.float32), high=layout.ACTION_HIGH.astype(np.float32), dtype=np.float32
+        )
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(layout.STATE_SIZE,), dtype=np.float32)
+
+        self.task = 0
+        self.h = np.asarray(config.task_h[0], dtype=np.float64)
+        self._t0 = 0.0
+        self._k = 0
+        self._placement: CycleTransform | None = None
+        self._last: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ scene hooks
+    def add_obstacle_bodies(self, body_ids) -> None:
+        """Declare bodies (built by the caller in `self.client`) as obstacles: contact with them is
+        reported as info['collision'] (and ends the episode if terminate_on_collision)."""
+        self._obstacles.update(int(b) for b in body_ids)
+
+    def clear_obstacle_bodies(self, remove: bool = True) -> None:
+        """Forget the obstacles (and remove them from the scene if `remove`)."""
+        if remove:
+            for b in self._obstacles:
+                pb.removeBody(b, physicsClientId=self.client)
+        self._obstacles.clear()
+
+    @property
+    def obstacle_bodies(self) -> frozenset[int]:
+        return frozenset(self._obstacles)
+
+    # ------------------------------------------------------------------ gym API
+    @property
+    def reference(self) -> ReferenceMotion:
+        return self.references[self.task]
+
+    @property
+    def time(self) -> float:
+        """Seconds since reset."""
+        return self._k * self.dt
+
+    @property
+    def clip_time(self) -> float:
+        """Reference clip time (t0 + time)."""
+        return self._t0 + self._k * self.dt
+
+    def set_command(self, h) -> None:
+        """Change the command h (n_h,) between steps."""
+        h = np.asarray(h, dtype=np.float64).reshape(-1)
+        if h.shape != (self.config.n_h,):
+            raise ConfigError(f"command h must have shape ({self.config.n_h},), got {h.shape}")
+        self.h = h
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        opts = dict(options or {})
+        unknown = set(opts) - {"task", "h", "phase", "planar_pose"}
+        if unknown:
+            raise ConfigError(f"unknown reset options {sorted(unknown)}")
+        task = opts.get("task")
+        if task is None:
+            task = int(self.np_random.integers(self.config.n_tasks))
+        task = int(task)
+        if not 0 <= task < self.config.n_tasks:
+            raise ConfigError(f"task {task} out of range 0..{self.config.n_tasks - 1}")
+        self.task = task
+        self.set_command(opts["h"] if opts.get("h") is not None else self.config.task_h[task])
+        phase = opts.get("phase")
+        if phase is None:
+            phase = float(self.np_random.random()) if self.config.random_phase_init else 0.0
+        ref = self.reference
+        self._t0 = float(phase) % 1.0 * ref.cycle_time
+        self._k = 0
+        pp = opts.get("planar_pose")
+        self._placement = None if pp is None else placement_for(ref, self._t0, *map(float, pp))
+        fr = ref.frame(self._t0, self._placement)
+        set_pose(self.client, self.humanoid, fr.root_pos, fr.root_orn, fr.joints, fr.root_vel, fr.root_ang_vel, fr.joint_vel)
+        obs, info = self._observe(fell=False, collision=False)
+        return obs, info
+
+    def step(self, a):
+        a = np.asarray(a, dtype=np.float64).reshape(layout.ACTION_SIZE)
+        targets = self._pd_targets(a)
+        c, hum, mode = self.client, self.humanoid, pb.STABLE_PD_CONTROL
+        vel, force, kp, kd = self._pd_vel, self._pd_force, self._pd_kp, self._pd_kd
+        for _ in range(self.n_pd_steps):
+            # pybullet computes the stable-PD torque from the current state when this command
+            # arrives (DeepMimic's cImpPDController, timestep 1/pd_hz) and applies it for one
+            # stepSimulation call only, so it has to be sent every PD period.
+            pb.setJointMotorControlMultiDofArray(
+                hum, _JOINTS, mode, targetPositions=targets, targetVelocities=vel, forces=force,
+                positionGains=kp, velocityGains=kd, physicsClientId=c,
+            )  # fmt: skip
+            pb.stepSimulation(physicsClientId=c)
+        self._k += 1
+        fell, collision = self._contacts()
+        obs, info = self._observe(fell, collision)
+        terminated = bool(
+            (self.config.early_termination and fell) or (self.config.terminate_on_collision and collision)
+        )
+        truncated = (not terminated) and self._k >= self.max_steps
+        return obs, self._last["reward"], terminated, truncated, info
+
+    def replay_step(self, joint_offset: float = 0.0, root_offset=(0.0, 0.0, 0.0)):
+        """Kinematic replay: advance one control step without physics and put the character exactly
+        on the task's reference (optionally perturbed: every joint rotated by `joint_offset` rad about
+        its local x axis / revolute joints offset by it, the root moved by `root_offset` m).
+        Returns (obs, reward, False, truncated, info) like `step`; contacts are not evaluated."""
+        self._k += 1
+        fr = self.reference.frame(self.clip_time, self._placement)
+        joints = fr.joints.copy()
+        if joint_offset:
+            from dishctl.sim._quat import quat_mul
+
+            dq = quat_from_axis_angle(np.array([1.0, 0.0, 0.0]), np.array(joint_offset))
+            sph = layout.JOINT_OFFSETS[layout.SPHERICAL][:, None] + np.arange(4)[None, :]
+            joints[sph] = quat_mul(joints[sph], dq)
+            joints[layout.JOINT_OFFSETS[layout.REVOLUTE]] += joint_offset
+        set_pose(
+            self.client, self.humanoid, fr.root_pos + np.asarray(root_offset, dtype=float), fr.root_orn, joints,
+            fr.root_vel, fr.root_ang_vel, fr.joint_vel,
+        )  # fmt: skip
+        obs, info = self._observe(fell=False, collision=False)
+        return obs, self._last["reward"], False, self._k >= self.max_steps, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        pos, _ = pb.getBasePositionAndOrientation(self.humanoid, physicsClientId=self.client)
+        w, h = self.config.render_width, self.config.render_height
+        view = pb.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=[pos[0], 0.8, pos[2]], distance=3.5, yaw=0, pitch=-15, roll=0, upAxisIndex=1,
+            physicsClientId=self.client,
+        )  # fmt: skip
+        proj = pb.computeProjectionMatrixFOV(fov=60, aspect=w / h, nearVal=0.1, farVal=50, physicsClientId=self.client)
+        img = pb.getCameraImage(w, h, view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=self.client)
+        return np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)[:, :, :3]
+
+    def close(self):
+        if getattr(self, "client", None) is not None and pb.isConnected(self.client):
+            pb.disconnect(self.client)
+        self.client = None
+
+    # ------------------------------------------------------------------ internals
+    def _pd_targets(self, a: np.ndarray) -> list[list[float]]:
+        """Per-joint target lists (quaternion xyzw or [angle]) in joint order for the PD command."""
+        q, rev = layout.action_to_targets(a)  # (8, 4), (4,)
+        ql, rl = q.tolist(), rev.tolist()
+        return [ql[i] if sph else [rl[i]] for sph, i in _TARGET_ORDER]
+
+    def _contacts(self) -> tuple[bool, bool]:
+        """(fell, collision) from the contacts of the last physics step."""
+        hum, plane, obst, fall_links = self.humanoid, self.plane, self._obstacles, self._fall_links
+        fell = collision = False
+        if obst:
+            pts = pb.getContactPoints(bodyA=hum, physicsClientId=self.client)
+        else:  # only ground contacts matter; skip the self-contacts
+            pts = pb.getContactPoints(bodyA=hum, bodyB=plane, physicsClientId=self.client)
+        for p in pts:
+            if p[1] == hum:
+                other, link = p[2], p[3]
+            else:
+                other, link = p[1], p[4]
+            if other == hum:
+                continue
+            if other == plane:
+                if link in fall_links:
+                    fell = True
+            elif other in obst:
+                collision = True
+        return fell, collision
+
+    def _observe(self, fell: bool, collision: bool):
+        c, hum = self.client, self.humanoid
+        ls = pb.getLinkStates(hum, list(range(15)), computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+        L = np.array([s[0] + s[1] + s[4] + s[6] + s[7] for s in ls])  # (15, 16)
+        base_pos, base_orn = pb.getBasePositionAndOrientation(hum, physicsClientId=c)
+        base_vel, base_ang_vel = pb.getBaseVelocity(hum, physicsClientId=c)
+        js = pb.getJointStatesMultiDof(hum, _JOINTS, physicsClientId=c)
+        root_pos, root_orn = np.array(base_pos), np.array(base_orn)
+        root_vel, root_ang_vel = np.array(base_vel), np.array(base_ang_vel)
+        joints = np.array([x for j in js for x in j[0]])  # (36,)
+        joint_vel = np.array([x for j in js for x in j[1]])  # (28,)
+
+        t = self.clip_time
+        ref = self.reference
+        phase = ref.phase(t)
+        s = build_state(phase, root_pos, root_orn, L[:, 0:3], L[:, 3:7], L[:, 10:13], L[:, 13:16])
+        com_vel = self._mass_base * root_vel + self._mass_links @ L[:, 10:13]
+
+        r_pos, r_orn, r_vel, r_ang_vel, r_com_vel, r_joints, r_joint_vel, r_ee_rel, r_ee_frame, r_ee_com = ref.targets(
+            t, self._placement
+        )
+        if self.config.reward == "dish":
+            if self.config.ee_frame == "root_heading":
+                ee, ref_ee = ee_relative(root_pos, root_orn, L[_EE, 7:10]), r_ee_rel
+            else:
+                ee, ref_ee = L[_EE, 7:10], r_ee_frame
+            reward_fn = dish_reward
+        else:
+            ee, ref_ee, reward_fn = L[_EE, 0:3], r_ee_com, deepmimic_reward
+        r, terms = reward_fn(
+            root_pos, root_orn, root_vel, root_ang_vel, joints, joint_vel, ee, com_vel,
+            r_pos, r_orn, r_vel, r_ang_vel, r_joints, r_joint_vel, ref_ee, r_com_vel,
+        )  # fmt: skip
+        obs = s.astype(np.float32)
+        info = {
+            "task": self.task,
+            "h": self.h.copy(),
+            "time": self.time,
+            "phase": phase,
+            "features": obs[self._feature_idx],
+            "planar_pose": planar_pose(L[layout.ROOT_LINK, 0:3], root_orn),
+            "reward_terms": terms,
+            "fell": fell,
+            "collision": collision,
+        }
+        self._last = {"reward": float(r)}
+        return obs, info

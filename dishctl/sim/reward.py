@@ -1,0 +1,105 @@
+"""Imitation rewards, computed once per control step against the task's own reference clip.
+
+'dish' (the paper's appendix, Sec. "Training Low-level Policy"):
+    r = 0.3 r_root + 0.2 r_pose + 0.15 r_vel + 0.15 r_ee + 0.2 r_com
+    r_root = exp(-0.5 |dp_r|^2 - 0.5 |dv_r|^2 - 0.5 |dq_r|^2 - 0.05 |dw_r|^2)
+    r_pose = exp(-2 sum_j |dq_j|^2)        r_vel = exp(-0.1 sum_j |dw_j|^2)
+    r_ee   = exp(-40 sum_e |dp_e|^2)       r_com = exp(-|dv_com|^2)
+  with root (pelvis = base) world position, velocity, orientation (|dq| = rotation angle between
+  the two orientations) and angular velocity; j over the 12 actuated joints (local rotation angle
+  of q_sim^-1 q_ref, revolute angle difference; local angular velocities); e over hands and feet
+  (by default relative to the root in each character's heading frame, as DeepMimic's
+  cSceneImitate; config ee_frame='world' uses world positions); COM velocity in the world.
+'deepmimic': pybullet's port (humanoid_stable_pd.getReward, useComReward=False): DeepMimic's
+  joint-weighted pose/velocity errors, mean end-effector error, composite root error, weights
+  0.5/0.05/0.15/0.2 normalised; offered so a policy can be compared with the port like for like.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dishctl.sim import layout
+
+W_DISH = {"root": 0.3, "pose": 0.2, "vel": 0.15, "ee": 0.15, "com": 0.2}
+
+_SPH_COORDS = layout.JOINT_OFFSETS[layout.SPHERICAL][:, None] + np.arange(4)[None, :]
+_REV_COORDS = layout.JOINT_OFFSETS[layout.REVOLUTE]
+# Joint-velocity dofs (28,) -> joint index (12,), to sum squared errors per joint.
+_VEL_JOINT = np.repeat(np.arange(12), np.where(layout.JOINT_DOFS == 4, 3, 1))
+_DM_W = layout.DEEPMIMIC_JOINT_WEIGHTS[layout.JOINT_INDICES]  # (12,)
+
+
+def _sq(d: np.ndarray) -> float:
+    """Squared norm of a 1-D array."""
+    return float(d @ d)
+
+
+def _rot_angle(q0: np.ndarray, q1: np.ndarray) -> float:
+    """Angle [0, pi] of the rotation between unit quaternions: 2 atan2(|v|, |w|) of q1 q0^-1, where
+    |w| = |q0 . q1| and |v| = sqrt(1 - w^2)."""
+    d = min(abs(float(q0 @ q1)), 1.0)
+    return 2.0 * math.atan2(math.sqrt(1.0 - d * d), d)
+
+
+def joint_errors(joints_sim, joints_ref, jvel_sim, jvel_ref) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint squared rotation errors (12,) and squared velocity errors (12,)."""
+    pose = np.empty(12)
+    d = np.minimum(np.abs(np.einsum("ij,ij->i", joints_sim[_SPH_COORDS], joints_ref[_SPH_COORDS])), 1.0)
+    pose[layout.SPHERICAL] = (2.0 * np.arctan2(np.sqrt(1.0 - d * d), d)) ** 2
+    pose[layout.REVOLUTE] = (joints_sim[_REV_COORDS] - joints_ref[_REV_COORDS]) ** 2
+    dv = jvel_sim - jvel_ref
+    vel = np.bincount(_VEL_JOINT, weights=dv * dv, minlength=12)
+    return pose, vel
+
+
+def dish_reward(
+    root_pos, root_orn, root_vel, root_ang_vel, joints, joint_vel, ee, com_vel,
+    ref_root_pos, ref_root_orn, ref_root_vel, ref_root_ang_vel, ref_joints, ref_joint_vel, ref_ee, ref_com_vel,
+) -> tuple[float, dict[str, float]]:  # fmt: skip
+    """The paper's imitation reward; returns (r, {'root','pose','vel','ee','com'} terms in [0, 1])."""
+    pose_e, vel_e = joint_errors(joints, ref_joints, joint_vel, ref_joint_vel)
+    d_root = (
+        0.5 * _sq(root_pos - ref_root_pos)
+        + 0.5 * _sq(root_vel - ref_root_vel)
+        + 0.5 * _rot_angle(root_orn, ref_root_orn) ** 2
+        + 0.05 * _sq(root_ang_vel - ref_root_ang_vel)
+    )
+    terms = {
+        "root": math.exp(-d_root),
+        "pose": math.exp(-2.0 * float(pose_e.sum())),
+        "vel": math.exp(-0.1 * float(vel_e.sum())),
+        "ee": math.exp(-40.0 * _sq((ee - ref_ee).ravel())),
+        "com": math.exp(-_sq(com_vel - ref_com_vel)),
+    }
+    return sum(W_DISH[k] * v for k, v in terms.items()), terms
+
+
+def deepmimic_reward(
+    root_pos, root_orn, root_vel, root_ang_vel, joints, joint_vel, ee, com_vel,
+    ref_root_pos, ref_root_orn, ref_root_vel, ref_root_ang_vel, ref_joints, ref_joint_vel, ref_ee, ref_com_vel,
+) -> tuple[float, dict[str, float]]:  # fmt: skip
+    """pybullet's DeepMimic port reward (ee: world link COM positions, (4, 3))."""
+    pose_e, vel_e = joint_errors(joints, ref_joints, joint_vel, ref_joint_vel)
+    w_root = layout.DEEPMIMIC_JOINT_WEIGHTS[0]
+    rot2 = _rot_angle(root_orn, ref_root_orn) ** 2
+    angv2 = float(np.sum((root_ang_vel - ref_root_ang_vel) ** 2))
+    pose_err = w_root * rot2 + float(_DM_W @ pose_e)
+    vel_err = w_root * angv2 + float(_DM_W @ vel_e)
+    ee_err = float(np.mean(np.sum((ee - ref_ee) ** 2, axis=-1)))
+    root_err = (
+        float(np.sum((root_pos - ref_root_pos) ** 2)) + 0.1 * rot2
+        + 0.01 * float(np.sum((root_vel - ref_root_vel) ** 2)) + 0.001 * angv2
+    )  # fmt: skip
+    terms = {
+        "root": math.exp(-5.0 * root_err),
+        "pose": math.exp(-2.0 * pose_err),
+        "vel": math.exp(-0.1 * vel_err),
+        "ee": math.exp(-40.0 * ee_err),
+        "com": math.exp(-10.0 * 0.1 * float(np.sum((com_vel - ref_com_vel) ** 2))),
+    }
+    w = {"pose": 0.5, "vel": 0.05, "ee": 0.15, "root": 0.2}
+    total = sum(w.values())
+    return sum(w[k] * terms[k] for k in w) / total, terms

@@ -16,7 +16,9 @@ so the character walks as in training. Only environment time is counted (policy 
   bare_spd    stepSimulation + pybullet's C++ stable PD every physics step, no state, reward or
               contact check: the floor of any DeepMimic-faithful env on pybullet
 Rounds interleave the variants so that load from other processes hits all of them alike; the
-median over rounds is reported, with ratios against `port` and `bare` from the same run.
+median over rounds is reported, with ratios against `port` and `bare` taken within each round
+(median over rounds). Times are process CPU time by default (--clock wall for wall time), so that
+other processes on a shared machine move the figures little.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ from dishctl.sim.kinematics import load_humanoid, set_pose  # noqa: E402
 
 CLIP = "humanoid3d_walk"
 EPISODE = 60
+# Timer for the variants: process CPU time by default (other processes on a shared machine then
+# barely move the figures), or wall time (--clock wall).
+_clock = time.process_time
 
 
 def action_table() -> np.ndarray:
@@ -82,17 +87,17 @@ class Ours:
         self.episodes = []
         while k < n:
             phase = float(self.rng.random())
-            t = time.perf_counter()
+            t = _clock()
             obs, _ = env.reset(options={"task": 0, "phase": phase})
-            el += time.perf_counter() - t
+            el += _clock() - t
             acts = []
             self.episodes.append((phase, acts))
             for j in range(min(EPISODE, n - k)):
                 a = self.policy(obs) if self.policy else self.table[j % len(self.table)]
                 acts.append(a)
-                t = time.perf_counter()
+                t = _clock()
                 obs, _, term, trunc, _ = env.step(a)
-                el += time.perf_counter() - t
+                el += _clock() - t
                 k += 1
                 if term or trunc:
                     break
@@ -108,16 +113,16 @@ class Port:
     def run(self, n) -> float:
         env, el, k = self.env, 0.0, 0
         while k < n:
-            t = time.perf_counter()
+            t = _clock()
             env.reset()
             s = env.record_state(0)
-            el += time.perf_counter() - t
+            el += _clock() - t
             for j in range(min(EPISODE, n - k)):
                 a = self.policy(s) if self.policy else self.table[j % len(self.table)]
-                t = time.perf_counter()
+                t = _clock()
                 _, done = port_control_step(env, a, substeps=8)
                 s = env.record_state(0)
-                el += time.perf_counter() - t
+                el += _clock() - t
                 k += 1
                 if done:
                     break
@@ -165,17 +170,17 @@ class Bare:
             fr = self.ref.frame(phase * self.ref.cycle_time)
             set_pose(c, body, fr.root_pos, fr.root_orn, fr.joints, fr.root_vel, fr.root_ang_vel, fr.joint_vel)
             for a in acts:
-                t0 = time.perf_counter()
+                t0 = _clock()
                 tg = self.targets(a)
                 for _ in range(8):
                     pb.setJointMotorControlMultiDofArray(
                         body, J, pb.STABLE_PD_CONTROL, targetPositions=tg, targetVelocities=self.vel,
                         forces=self.force, positionGains=self.kp, velocityGains=self.kd, physicsClientId=c,
                     )  # fmt: skip
-                    t1 = time.perf_counter()
+                    t1 = _clock()
                     pb.stepSimulation(physicsClientId=c)
-                    t_step += time.perf_counter() - t1
-                t_all += time.perf_counter() - t0
+                    t_step += _clock() - t1
+                t_all += _clock() - t0
         self.last_base = pb.getBasePositionAndOrientation(body, physicsClientId=c)[0]
         return t_step, t_all
 
@@ -186,7 +191,10 @@ def main(argv=None) -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="cProfile our env and print where the time goes")
     ap.add_argument("--skip", nargs="*", default=[], help="variants to leave out")
+    ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu", help="process CPU time (default) or wall time")
     args = ap.parse_args(argv)
+    global _clock
+    _clock = time.process_time if args.clock == "cpu" else time.perf_counter
 
     table = action_table()
     policy = make_policy()
@@ -212,18 +220,27 @@ def main(argv=None) -> None:
     rates = {k: v for k, v in rates.items() if v}
     med = {k: float(np.median(v)) for k, v in rates.items()}
     n_ep = len(ours.episodes)
-    print(f"control steps/s (median of {args.rounds} rounds x {args.steps} steps in {n_ep} episodes, 8 physics steps each):")
+    print(f"control steps/s ({args.clock} time; median of {args.rounds} rounds x {args.steps} steps in {n_ep} episodes, 8 physics steps each):")
     for k, v in med.items():
         print(f"  {k:12s} {v:8.0f}   rounds: {', '.join(f'{x:.0f}' for x in rates[k])}")
     end = pb.getBasePositionAndOrientation(ours.env.humanoid, physicsClientId=ours.env.client)[0]
     print(f"  (replay check: |ours - bare| final base position = {np.linalg.norm(np.subtract(end, bare.last_base)):.2e} m)")
+    # Ratios are taken within each round (the variants of a round ran back to back, under about
+    # the same load) and then the median over rounds is reported: steadier than a ratio of medians
+    # when other processes come and go.
+    def ratio(a, b):
+        return float(np.median(np.divide(rates[a], rates[b])))
+
     for name in ("ours", "ours_pd120"):
         if name not in med:
             continue
         if "port" in med:
-            print(f"  {name} / port     = {med[name] / med['port']:.2f}x")
-        print(f"  {name} / bare     = {med[name] / med['bare']:.0%}")
-        print(f"  {name} / bare_spd = {med[name] / med['bare_spd']:.0%}")
+            print(f"  {name} / port     = {ratio(name, 'port'):.2f}x")
+        print(f"  {name} / bare     = {ratio(name, 'bare'):.0%}")
+        print(f"  {name} / bare_spd = {ratio(name, 'bare_spd'):.0%}")
+    if "port" in med:
+        print(f"  ceiling with stable PD every physics step: bare_spd / port = {ratio('bare_spd', 'port'):.2f}x, "
+              f"bare_spd / bare = {ratio('bare_spd', 'bare'):.0%}")
     if args.profile and "ours" in runners:
         pr = cProfile.Profile()
         pr.enable()

@@ -31,6 +31,7 @@ info: 'task', 'h', 'time' (s since reset), 'phase', 'features' (n_x,) float32, '
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -43,20 +44,22 @@ from dishctl.sim import layout
 from dishctl.sim._quat import quat_from_axis_angle
 from dishctl.sim.clips import CycleTransform
 from dishctl.sim.config import EnvConfig
-from dishctl.sim.features import FEATURE_SETS, planar_pose
+from dishctl.sim.features import FEATURE_SETS
 from dishctl.sim.kinematics import (
     ReferenceMotion,
-    build_state,
     ee_relative,
     link_masses,
     load_humanoid,
     placement_for,
     set_pose,
+    state_from_links,
 )
 from dishctl.sim.reward import deepmimic_reward, dish_reward
 
 ENV_ID = "dish/HumanoidImitation-v0"
 _JOINTS = layout.JOINT_INDICES.tolist()
+_LINKS = list(range(layout.N_LINKS))
+_chain = itertools.chain.from_iterable
 _EE = layout.END_EFFECTORS
 # For each joint: (is spherical, index among the spherical / revolute joints).
 _TARGET_ORDER = [
@@ -86,6 +89,9 @@ class HumanoidImitationEnv(gym.Env):
         self.n_pd_steps = config.pd_steps
         self.max_steps = int(round(config.episode_seconds * config.control_hz))
         self._feature_idx = FEATURE_SETS[config.features]
+        fi = self._feature_idx  # every feature set is a contiguous range: a slice copy is cheaper
+        contiguous = len(fi) > 0 and np.array_equal(fi, np.arange(fi[0], fi[0] + len(fi)))
+        self._feature_slice = slice(int(fi[0]), int(fi[0]) + len(fi)) if contiguous else None
 
         self.client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         c = self.client
@@ -203,18 +209,18 @@ class HumanoidImitationEnv(gym.Env):
 
     def step(self, a):
         a = np.asarray(a, dtype=np.float64).reshape(layout.ACTION_SIZE)
-        targets = self._pd_targets(a)
+        targets = self._pd_targets(a)  # built once per control step
         c, hum, mode = self.client, self.humanoid, pb.STABLE_PD_CONTROL
         vel, force, kp, kd = self._pd_vel, self._pd_force, self._pd_kp, self._pd_kd
+        spd, step = pb.setJointMotorControlMultiDofArray, pb.stepSimulation
         for _ in range(self.n_pd_steps):
             # pybullet computes the stable-PD torque from the current state when this command
             # arrives (DeepMimic's cImpPDController, timestep 1/pd_hz) and applies it for one
-            # stepSimulation call only, so it has to be sent every PD period.
-            pb.setJointMotorControlMultiDofArray(
-                hum, _JOINTS, mode, targetPositions=targets, targetVelocities=vel, forces=force,
-                positionGains=kp, velocityGains=kd, physicsClientId=c,
-            )  # fmt: skip
-            pb.stepSimulation(physicsClientId=c)
+            # stepSimulation call only, so it has to be sent every PD period. Positional arguments
+            # (bodyUniqueId, jointIndices, controlMode, targetPositions, targetVelocities, forces,
+            # positionGains, velocityGains) spare most of the keyword parsing.
+            spd(hum, _JOINTS, mode, targets, vel, force, kp, kd, physicsClientId=c)
+            step(c)
         self._k += 1
         fell, collision = self._contacts()
         obs, info = self._observe(fell, collision)
@@ -294,21 +300,27 @@ class HumanoidImitationEnv(gym.Env):
         return fell, collision
 
     def _observe(self, fell: bool, collision: bool):
+        """The state s, the reward against the task's reference and the info dict at the current
+        time. Few pybullet calls (one batched getLinkStates) and few numpy temporaries: this runs
+        once per control step and is most of the env's own (non-Bullet) cost."""
         c, hum = self.client, self.humanoid
-        ls = pb.getLinkStates(hum, list(range(15)), computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
-        L = np.array([s[0] + s[1] + s[4] + s[6] + s[7] for s in ls])  # (15, 16)
+        ls = pb.getLinkStates(hum, _LINKS, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+        # (15, 16): COM pos (3), COM orn (4), link-frame pos (3), lin vel (3), ang vel (3)
+        L = np.fromiter(_chain(s[0] + s[1] + s[4] + s[6] + s[7] for s in ls), np.float64, 240).reshape(15, 16)
         base_pos, base_orn = pb.getBasePositionAndOrientation(hum, physicsClientId=c)
         base_vel, base_ang_vel = pb.getBaseVelocity(hum, physicsClientId=c)
         js = pb.getJointStatesMultiDof(hum, _JOINTS, physicsClientId=c)
-        root_pos, root_orn = np.array(base_pos), np.array(base_orn)
-        root_vel, root_ang_vel = np.array(base_vel), np.array(base_ang_vel)
-        joints = np.array([x for j in js for x in j[0]])  # (36,)
-        joint_vel = np.array([x for j in js for x in j[1]])  # (28,)
+        B = np.array(base_pos + base_orn + base_vel + base_ang_vel)  # (13,)
+        root_pos, root_orn, root_vel, root_ang_vel = B[0:3], B[3:7], B[7:10], B[10:13]
+        J = np.fromiter(itertools.chain(_chain(j[0] for j in js), _chain(j[1] for j in js)), np.float64, 64)
+        joints, joint_vel = J[:36], J[36:]  # (36,), (28,)
 
         t = self.clip_time
         ref = self.reference
         phase = ref.phase(t)
-        s = build_state(phase, root_pos, root_orn, L[:, 0:3], L[:, 3:7], L[:, 10:13], L[:, 13:16])
+        x, y, z, w = base_orn
+        h = math.atan2(2.0 * (w * y - x * z), 1.0 - 2.0 * (y * y + z * z))  # heading_of(root_orn)
+        s = state_from_links(phase, root_pos, root_orn, L, h)
         com_vel = self._mass_base * root_vel + self._mass_links @ L[:, 10:13]
 
         r_pos, r_orn, r_vel, r_ang_vel, r_com_vel, r_joints, r_joint_vel, r_ee_rel, r_ee_frame, r_ee_com = ref.targets(
@@ -327,13 +339,15 @@ class HumanoidImitationEnv(gym.Env):
             r_pos, r_orn, r_vel, r_ang_vel, r_joints, r_joint_vel, ref_ee, r_com_vel,
         )  # fmt: skip
         obs = s.astype(np.float32)
+        fs = self._feature_slice
+        lx, _, lz = ls[layout.ROOT_LINK][0]  # root link COM: features.planar_pose(L[ROOT_LINK, 0:3], orn)
         info = {
             "task": self.task,
             "h": self.h.copy(),
             "time": self.time,
             "phase": phase,
-            "features": obs[self._feature_idx],
-            "planar_pose": planar_pose(L[layout.ROOT_LINK, 0:3], root_orn),
+            "features": obs[self._feature_idx] if fs is None else obs[fs].copy(),
+            "planar_pose": np.array([lx, -lz, h]),
             "reward_terms": terms,
             "fell": fell,
             "collision": collision,

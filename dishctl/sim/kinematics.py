@@ -139,6 +139,30 @@ def build_state(phase, root_pos, root_orn, link_pos, link_orn, link_vel, link_an
     return out
 
 
+def state_from_links(phase: float, root_pos: np.ndarray, root_orn, L: np.ndarray, h: float) -> np.ndarray:
+    """build_state for the env's fast path: the same arithmetic (bit for bit: same matrix products on
+    arrays of the same shapes and layouts), with the link data taken from the (15, 16) array of
+    `read_links` (COM pos 0:3, orn 3:7, link-frame pos 7:10, lin vel 10:13, ang vel 13:16) and the
+    heading h = heading_of(root_orn) given by the caller (it is needed for the reward too)."""
+    c, s = math.cos(h), math.sin(h)
+    out = np.empty(layout.STATE_SIZE)
+    out[0] = phase
+    out[1] = root_pos[1]
+    X = np.empty((3 * N_L, 3))  # (45, 3) = concatenate([link_pos - root_pos, link_vel, link_ang_vel])
+    X[:N_L] = L[:, 0:3] - root_pos
+    X[N_L : 2 * N_L] = L[:, 10:13]
+    X[2 * N_L :] = L[:, 13:16]
+    R = X @ np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # (45, 3)
+    pose = out[layout.STATE_POSE].reshape(N_L, 7)
+    pose[:, 0:3] = R[:N_L]
+    out[layout.STATE_VEL].reshape(N_L, 2, 3)[:] = R[N_L:].reshape(2, N_L, 3).transpose(1, 0, 2)
+    sh, ch = math.sin(0.5 * h), math.cos(0.5 * h)
+    q = L[:, 3:7] @ np.array([[0.0, ch, 0.0, sh], [sh, 0.0, ch, 0.0], [0.0, -sh, 0.0, ch], [ch, 0.0, -sh, 0.0]])
+    q[q[:, 0] < 0.0] *= -1.0
+    pose[:, 3:7] = q
+    return out
+
+
 def ee_relative(root_pos: np.ndarray, root_orn: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:
     """End-effector positions (4, 3) relative to the root horizontally, in the heading frame, with
     their absolute height (DeepMimic's end-effector reward on flat ground)."""
@@ -165,6 +189,7 @@ _EE_P_ROWS = np.concatenate(
     + [_P0 + 3 * (16 + e) + np.arange(3) for e in layout.END_EFFECTORS]
 )
 _ROOT_V_ROWS = np.concatenate([_V0 + np.arange(6), _V0 + 96 + np.arange(3)])
+_PV_ROWS = np.concatenate([_EE_P_ROWS, _ROOT_V_ROWS])  # (36,): 9 points then 3 vectors
 
 
 @dataclass
@@ -288,15 +313,18 @@ class ReferenceMotion:
         row, c = self._row(t)
         tr = self._transform(c, placement)
         cy, sy = math.cos(tr.yaw), math.sin(tr.yaw)
-        P = _rot_y(row[_EE_P_ROWS].reshape(9, 3), cy, sy) + tr.offset  # base, ee COM (4), ee frame (4)
-        V = _rot_y(row[_ROOT_V_ROWS].reshape(3, 3), cy, sy)  # root vel, root ang vel, COM vel
+        # One product for the 9 points (base, ee COM (4), ee frame (4)) and the 3 vectors (root vel,
+        # root ang vel, COM vel); the points then get the offset.
+        PV = row[_PV_ROWS].reshape(12, 3) @ np.array([[cy, 0.0, -sy], [0.0, 1.0, 0.0], [sy, 0.0, cy]])
+        P = PV[:9]
+        P += tr.offset
         q = row[_Q0 : _Q0 + 4]
         q = _qmul_y(math.sin(0.5 * tr.yaw), math.cos(0.5 * tr.yaw), q / math.sqrt(q @ q))
         J = row[_J0:]
         joints = J[:36].copy()
         sq = joints[_SPH_COORDS]
-        joints[_SPH_COORDS] = sq / np.sqrt(np.sum(sq * sq, axis=-1, keepdims=True))
-        return P[0], q, V[0], V[1], V[2], joints, J[36:64], J[64:76].reshape(4, 3), P[5:9], P[1:5]
+        joints[_SPH_COORDS] = sq / np.sqrt(np.einsum("ij,ij->i", sq, sq))[:, None]
+        return P[0], q, PV[9], PV[10], PV[11], joints, J[36:64], J[64:76].reshape(4, 3), P[5:9], P[1:5]
 
     def frame(self, t: float, placement: CycleTransform | None = None) -> RefFrame:
         """Full reference kinematics at time t."""

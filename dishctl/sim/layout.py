@@ -123,9 +123,13 @@ def action_to_targets(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     axis = a[ACTION_SPH_AXIS]  # (8, 3)
     half = 0.5 * a[ACTION_SPH_ANGLE]  # (8,)
     n = np.sqrt(np.einsum("ij,ij->i", axis, axis))
-    k = np.where(n > 1e-12, np.sin(half) / np.where(n > 1e-12, n, 1.0), 0.0)
+    ok = n > 1e-12
+    if ok.all():  # the usual case, without the masking temporaries (same values)
+        k = np.sin(half) / n
+    else:
+        k = np.where(ok, np.sin(half) / np.where(ok, n, 1.0), 0.0)
     q = np.empty((len(SPHERICAL), 4))
-    q[:, :3] = axis * k[:, None]
+    np.multiply(axis, k[:, None], out=q[:, :3])
     q[:, 3] = np.cos(half)
     return q, a[ACTION_REV_ANGLE]
 

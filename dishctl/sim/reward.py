@@ -25,11 +25,11 @@ from dishctl.sim import layout
 
 W_DISH = {"root": 0.3, "pose": 0.2, "vel": 0.15, "ee": 0.15, "com": 0.2}
 
-_SPH_COORDS = layout.JOINT_OFFSETS[layout.SPHERICAL][:, None] + np.arange(4)[None, :]
 _REV_COORDS = layout.JOINT_OFFSETS[layout.REVOLUTE]
-# Joint-velocity dofs (28,) -> joint index (12,), to sum squared errors per joint.
-_VEL_JOINT = np.repeat(np.arange(12), np.where(layout.JOINT_DOFS == 4, 3, 1))
 _DM_W = layout.DEEPMIMIC_JOINT_WEIGHTS[layout.JOINT_INDICES]  # (12,)
+# Start of each joint's block in the 28-D joint velocity vector (for np.add.reduceat).
+_VEL_OFFSETS = np.concatenate([[0], np.cumsum(np.where(layout.JOINT_DOFS == 4, 3, 1))[:-1]])
+_SPH = layout.SPHERICAL
 
 
 def _sq(d: np.ndarray) -> float:
@@ -46,12 +46,13 @@ def _rot_angle(q0: np.ndarray, q1: np.ndarray) -> float:
 
 def joint_errors(joints_sim, joints_ref, jvel_sim, jvel_ref) -> tuple[np.ndarray, np.ndarray]:
     """Per-joint squared rotation errors (12,) and squared velocity errors (12,)."""
-    pose = np.empty(12)
-    d = np.minimum(np.abs(np.einsum("ij,ij->i", joints_sim[_SPH_COORDS], joints_ref[_SPH_COORDS])), 1.0)
-    pose[layout.SPHERICAL] = (2.0 * np.arctan2(np.sqrt(1.0 - d * d), d)) ** 2
+    # Per-joint sums of the coordinate products: for a spherical joint, q_sim . q_ref.
+    pose = np.add.reduceat(joints_sim * joints_ref, layout.JOINT_OFFSETS)  # (12,)
+    d = np.minimum(np.abs(pose[_SPH]), 1.0)
+    pose[_SPH] = (2.0 * np.arctan2(np.sqrt(1.0 - d * d), d)) ** 2
     pose[layout.REVOLUTE] = (joints_sim[_REV_COORDS] - joints_ref[_REV_COORDS]) ** 2
     dv = jvel_sim - jvel_ref
-    vel = np.bincount(_VEL_JOINT, weights=dv * dv, minlength=12)
+    vel = np.add.reduceat(dv * dv, _VEL_OFFSETS)
     return pose, vel
 
 
@@ -60,7 +61,12 @@ def dish_reward(
     ref_root_pos, ref_root_orn, ref_root_vel, ref_root_ang_vel, ref_joints, ref_joint_vel, ref_ee, ref_com_vel,
 ) -> tuple[float, dict[str, float]]:  # fmt: skip
     """The paper's imitation reward; returns (r, {'root','pose','vel','ee','com'} terms in [0, 1])."""
-    pose_e, vel_e = joint_errors(joints, ref_joints, joint_vel, ref_joint_vel)
+    # Only the sums over joints are needed here: sum_j |dq_j|^2 and sum_j |dw_j|^2.
+    d = np.minimum(np.abs(np.add.reduceat(joints * ref_joints, layout.JOINT_OFFSETS)[_SPH]), 1.0)
+    ang = 2.0 * np.arctan2(np.sqrt(1.0 - d * d), d)  # (8,) spherical joint rotation errors
+    dr = joints[_REV_COORDS] - ref_joints[_REV_COORDS]  # (4,) revolute angle errors
+    dv = joint_vel - ref_joint_vel
+    d_ee = (ee - ref_ee).ravel()
     d_root = (
         0.5 * _sq(root_pos - ref_root_pos)
         + 0.5 * _sq(root_vel - ref_root_vel)
@@ -69,9 +75,9 @@ def dish_reward(
     )
     terms = {
         "root": math.exp(-d_root),
-        "pose": math.exp(-2.0 * float(pose_e.sum())),
-        "vel": math.exp(-0.1 * float(vel_e.sum())),
-        "ee": math.exp(-40.0 * _sq((ee - ref_ee).ravel())),
+        "pose": math.exp(-2.0 * (float(ang @ ang) + float(dr @ dr))),
+        "vel": math.exp(-0.1 * float(dv @ dv)),
+        "ee": math.exp(-40.0 * float(d_ee @ d_ee)),
         "com": math.exp(-_sq(com_vel - ref_com_vel)),
     }
     return sum(W_DISH[k] * v for k, v in terms.items()), terms

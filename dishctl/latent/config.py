@@ -1,0 +1,110 @@
+"""Config models of the latent subpackage: the APIAE internal model, the fit loop, rollout collection.
+
+Defaults are the paper's (App. "Training internal models") and, where the paper is silent, the
+authors' public APIAE code (update rate 0.1, Adam 1e-3, resampling below ESS 0.3 L, p0 variance 10).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import Field, model_validator
+
+from dishctl._base import StrictModel
+
+
+class APIAEConfig(StrictModel):
+    """The DISH internal model: latent SDE + Gaussian generative net + backward-RNN inference."""
+
+    n_z: int = Field(3, gt=0, description="Latent state dimension (paper: 3).")
+    n_h: int = Field(1, gt=0, description="Command dimension; also the control/noise dimension of the SDE (paper: 1).")
+    K: int = Field(10, ge=2, description="Time steps per training window (paper: 10).")
+    L: int = Field(32, ge=1, description="Sampled latent trajectories per window (paper: 32).")
+    R: int = Field(4, ge=1, description="Path-integral passes; R-1 adaptations (paper: 4).")
+    dt: float = Field(0.1, gt=0, description="Model time step in seconds (paper: 0.1).")
+    n_linear: int = Field(16, ge=1, description="Linear models mixed by the softmax of the dynamics net.")
+    gen_hidden: int = Field(128, gt=0, description="tanh units of the generative net z -> (mean, log-std).")
+    rnn_hidden: int = Field(8, gt=0, description="tanh units of the backward inference RNN.")
+    update_rate: float = Field(0.1, gt=0, le=1, description="Step of the path-integral update of q0 mean and u.")
+    ess_threshold: float = Field(0.3, gt=0, le=1, description="Resample when ESS < ess_threshold * L.")
+    resample: bool = Field(True, description="Resample particles when the ESS drops (authors' 'af' mode).")
+    p0_var: float = Field(10.0, gt=0, description="Variance of the isotropic latent prior p0 = N(0, p0_var I).")
+    init_A: float = Field(-1.0, description="Initial A = init_A * I of every linear model.")
+    init_sigma: float = Field(0.01, description="Initial entries of sigma (n_z x n_h) of every linear model.")
+    log_std_min: float = Field(-5.0, description="Floor of the generative log-std (normalised units).")
+    adapt_grad: Literal["full", "envelope"] = Field(
+        "full",
+        description="'full': backpropagate through the R-1 adaptations (authors); 'envelope': treat the "
+        "adaptation increments as constants (cheaper; exact at the optimum of u by the envelope theorem).",
+    )
+
+
+class BaselineConfig(StrictModel):
+    """Ablation baselines sas', shs', zaz' (paper App. "Training internal models", Table base)."""
+
+    n_linear: int = Field(16, ge=1, description="Linear models of the locally linear transition net (as DISH).")
+    gen_hidden: int = Field(128, gt=0, description="tanh units of the zaz' encoder and decoder (as DISH).")
+    n_z: int = Field(3, gt=0, description="zaz' latent dimension (as DISH).")
+    init_A: float = Field(-1.0, description="Initial A = init_A * I of the transition models (as DISH).")
+    init_sigma: float = Field(0.01, description="Initial entries of the input matrix of the transition models.")
+    vae_beta: float = Field(1.0, gt=0, description="Weight of the KL term of the zaz' VAE.")
+
+
+class FitLatentConfig(StrictModel):
+    """The `fit-latent` stage: which model, how long, how to evaluate."""
+
+    model: Literal["dish", "sas", "shs", "zaz"] = Field("dish", description="Internal model to fit.")
+    apiae: APIAEConfig = Field(default_factory=APIAEConfig, description="DISH model settings.")
+    baseline: BaselineConfig = Field(default_factory=BaselineConfig, description="Baseline settings.")
+    epochs: int = Field(3000, ge=1, description="Passes over the training windows (authors: 3000).")
+    max_seconds: Optional[float] = Field(None, gt=0, description="Stop after this wall time (None: no limit).")
+    batch_size: int = Field(128, ge=1, description="Windows per optimiser step.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (authors: 1e-3).")
+    grad_clip: Optional[float] = Field(100.0, gt=0, description="Clip the global gradient norm (None: off).")
+    holdout_fraction: float = Field(0.1, ge=0, lt=1, description="Fraction of episodes held out for evaluation.")
+    max_windows: Optional[int] = Field(None, ge=1, description="Use at most this many training windows.")
+    eval_every: int = Field(10, ge=1, description="Evaluate held-out ELBO / reconstruction every N epochs.")
+    eval_windows: int = Field(512, ge=1, description="Held-out windows used per evaluation.")
+    checkpoint_every: int = Field(50, ge=1, description="Write a resumable checkpoint every N epochs.")
+    num_threads: int = Field(2, ge=1, description="torch.set_num_threads for the fit.")
+    device: str = Field("cpu", description="Torch device (cpu, cuda).")
+    seed: int = Field(0, description="Seed of initialisation, shuffling and sampling.")
+    plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
+    plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
+    plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],
+                                description="Constant commands of the plotted open-loop rollouts.")
+
+
+class CommandScheduleConfig(StrictModel):
+    """Random command schedule of a rollout (see `dishctl.latent.commands`)."""
+
+    h_max: float = Field(1.5, gt=0, description="|h| bound; > 1 goes beyond the trained range [-1, 1].")
+    p_piecewise: float = Field(0.5, ge=0, le=1, description="Fraction of episodes with piecewise-constant h (else smooth).")
+    hold_seconds: tuple[float, float] = Field((1.0, 4.0), description="Min/max hold of a piecewise-constant level.")
+    p_task_level: float = Field(0.3, ge=0, le=1, description="Chance a piecewise level is exactly -1, 0 or +1.")
+    n_sines: int = Field(3, ge=1, description="Sinusoids summed in a smooth schedule.")
+    period_seconds: tuple[float, float] = Field((2.0, 12.0), description="Min/max period of the smooth sinusoids.")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "CommandScheduleConfig":
+        for name in ("hold_seconds", "period_seconds"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must satisfy 0 < min <= max, got {lo, hi}")
+        return self
+
+
+class CollectConfig(StrictModel):
+    """The `collect-rollouts` stage."""
+
+    episodes: int = Field(64, ge=1, description="Rollouts to collect.")
+    episode_seconds: float = Field(20.0, gt=0, description="Maximum rollout length (DeepMimic: 20 s).")
+    workers: int = Field(2, ge=1, description="Worker processes running the simulation.")
+    feature_set: str = Field("vel90", description="Model features stored with the states (dishctl.sim.features).")
+    model_dt: float = Field(0.1, gt=0, description="Model step; windows take every (model_dt * control_hz)-th step.")
+    K: int = Field(10, ge=2, description="Window length in model steps.")
+    window_hop: int = Field(3, ge=1, description="Control steps between consecutive window starts.")
+    commands: CommandScheduleConfig = Field(default_factory=CommandScheduleConfig, description="Command schedule.")
+    compression: Literal["gzip", "lzf", "none"] = Field("gzip", description="HDF5 compression filter.")
+    chunk_rows: int = Field(1024, ge=16, description="HDF5 chunk length in control steps.")
+    seed: int = Field(0, description="Seed of commands and episode resets.")

@@ -1,0 +1,239 @@
+"""Building blocks shared by DISH and the baselines, written for speed on small CPU matrices.
+
+* `LocallyLinear`: the transition net of DISH (and, with other inputs, of sas'/shs'/zaz'): a softmax
+  over `n_linear` linear models of the state gives A(x), b(x), sigma(x), and
+  xdot = A(x) x + b(x) + sigma(x) y. The 16 models are evaluated as ONE matmul: with
+  phi = [x, 1, y] and gate weights alpha (softmax), xdot = (alpha (x) phi) @ M where M stacks the
+  per-model [A^T; b^T; sigma^T] (n_linear * (n_x + 1 + n_y), n_x).
+* `GaussianDecoder`: z -> tanh(n_hidden) -> (mean, log-std) of a diagonal Gaussian over features,
+  with a fused negative log-likelihood (`nll`) whose backward is written by hand: the likelihood of
+  every particle at every step is the hot spot of APIAE training, and a hand-written backward saves
+  the dozen autograd nodes and temporaries the composed version would keep per step.
+* `BackwardRNN`: the APIAE inference net (8 tanh units run backwards over the window).
+
+Parameters are initialised from an explicit `torch.Generator` (PyTorch's default uniform scheme).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def init_linear_(layer: nn.Linear, generator: torch.Generator) -> nn.Linear:
+    """PyTorch's default Linear init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), from `generator`."""
+    bound = 1.0 / math.sqrt(layer.in_features)
+    with torch.no_grad():
+        layer.weight.uniform_(-bound, bound, generator=generator)
+        if layer.bias is not None:
+            layer.bias.uniform_(-bound, bound, generator=generator)
+    return layer
+
+
+class LocallyLinear(nn.Module):
+    """xdot = A(x) x + b(x) + sigma(x) y with [A, b, sigma](x) = sum_m softmax(W x + c)_m [A_m, b_m, sigma_m].
+
+    This is the authors' DynNet (Dense(16, softmax) followed by a bias-free Dense onto the entries of
+    A, b, sigma): the bias-free output layer *is* the stack of 16 linear models. Initialised to
+    A_m = init_A I, b_m = 0, sigma_m = init_sigma (every entry), the fixed point of the authors'
+    "short regression" onto A = -I, b = 0, sigma = 0.01, reached here exactly.
+    """
+
+    def __init__(self, n_x: int, n_y: int, n_linear: int, init_A: float, init_sigma: float,
+                 generator: torch.Generator):
+        super().__init__()
+        self.n_x, self.n_y, self.n_linear = n_x, n_y, n_linear
+        self.n_phi = n_x + 1 + n_y
+        self.gate = init_linear_(nn.Linear(n_x, n_linear), generator)
+        M = torch.zeros(n_linear, self.n_phi, n_x)  # (M, P, n_x): rows [A^T; b^T; sigma^T]
+        M[:, :n_x, :] = init_A * torch.eye(n_x)
+        M[:, n_x + 1:, :] = init_sigma
+        self.M = nn.Parameter(M)
+
+    def forward(self, x: Tensor, y: Tensor) -> Tensor:
+        """x (..., n_x), y (..., n_y) -> xdot (..., n_x)."""
+        alpha = torch.softmax(self.gate(x), dim=-1)  # (..., M)
+        phi = torch.cat([x, torch.ones_like(x[..., :1]), y], dim=-1)  # (..., P)
+        outer = (alpha.unsqueeze(-1) * phi.unsqueeze(-2)).flatten(-2)  # (..., M*P)
+        return outer @ self.M.reshape(-1, self.n_x)
+
+    def euler(self, x: Tensor, y: Tensor, dt: float) -> Tensor:
+        """x + dt * f(x, y) for x (..., n_x), y (..., n_y), with the fused forward/backward."""
+        if self.n_x > self.n_linear:  # large state (sas', shs'): the outer-product form is cheaper
+            return x + dt * self(x, y)
+        shape = x.shape
+        out = _LocallyLinearStep.apply(x.reshape(-1, self.n_x), y.reshape(-1, self.n_y), self.gate.weight,
+                                       self.gate.bias, self.M.view(self.n_linear, -1), float(dt))
+        return out.view(shape)
+
+    def coefficients(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """A (..., n_x, n_x), b (..., n_x), sigma (..., n_x, n_y) at states x (..., n_x)."""
+        alpha = torch.softmax(self.gate(x), dim=-1)
+        coef = (alpha @ self.M.reshape(self.n_linear, -1)).unflatten(-1, (self.n_phi, self.n_x))
+        A = coef[..., : self.n_x, :].transpose(-1, -2)
+        b = coef[..., self.n_x, :]
+        sigma = coef[..., self.n_x + 1:, :].transpose(-1, -2)
+        return A, b, sigma
+
+
+class _GaussianNLL(torch.autograd.Function):
+    """-log N(x | mu(z), diag(exp(2 ls(z)))) summed over features, for particles z (B, L, n_z)
+    and one observation per window x (B, n_x). Forward and backward in a handful of kernels.
+
+    The mean and log-std halves of the output layer are separate contiguous matmuls (elementwise
+    kernels on strided halves of one output are several times slower on CPU). The log-std is
+    floored at `ls_min` (clamp, zero gradient below it), so a feature the model explains exactly
+    (e.g. a constant one) cannot drive the likelihood to infinity.
+    """
+
+    @staticmethod
+    def forward(ctx, z, x, W1, b1, W2, b2, ls_min: float):  # type: ignore[override]
+        B, L, n_z = z.shape
+        n_x = x.shape[-1]
+        N = B * L
+        z2 = z.reshape(N, n_z)
+        hid = torch.addmm(b1, z2, W1.t()).tanh_()  # (N, H)
+        mu = torch.addmm(b2[:n_x], hid, W2[:n_x].t()).view(B, L, n_x)
+        ls = torch.addmm(b2[n_x:], hid, W2[n_x:].t()).view(B, L, n_x)
+        ls.clamp_min_(ls_min)
+        e = torch.sub(x.unsqueeze(1), mu, out=mu)  # e = x - mu (reuses mu's memory)
+        # D = d nll / d [mu, ls] (N, 2 n_x), kept contiguous so the backward is two big matmuls:
+        # d/dmu = -e/var ; d/dls = 1 - e^2/var, zero where the floor is active.
+        D = torch.empty(N, 2 * n_x, dtype=z.dtype)
+        q = D[:, :n_x].view(B, L, n_x)
+        torch.mul(ls.mul(-2.0).exp_(), e, out=q)  # q = e / var
+        nll = torch.sum(ls, -1)
+        e.mul_(q)  # e <- e^2 / var
+        nll.add_(e.sum(-1), alpha=0.5).add_(0.5 * n_x * LOG_2PI)  # (B, L)
+        free = ls.sub_(ls_min).sign_()  # 1 where the log-std has a gradient, 0 where clamped
+        torch.mul(e.neg_().add_(1.0), free, out=D[:, n_x:].view(B, L, n_x))
+        q.neg_()
+        ctx.save_for_backward(z2, hid, D, W1, W2)
+        return nll
+
+    @staticmethod
+    def backward(ctx, g):  # type: ignore[override]
+        z2, hid, D, W1, W2 = ctx.saved_tensors
+        N = D.shape[0]
+        G = D * g.reshape(N, 1)  # (N, 2 n_x)
+        dW2 = G.t() @ hid  # (2 n_x, H)
+        ones = torch.ones(1, N, dtype=G.dtype)
+        db2 = (ones @ G).view(-1)
+        dpre = torch.ops.aten.tanh_backward(G @ W2, hid)  # (N, H): (G W2) * (1 - hid^2)
+        dW1 = dpre.t() @ z2
+        db1 = (ones @ dpre).view(-1)
+        dz = (dpre @ W1).view(g.shape[0], g.shape[1], -1) if ctx.needs_input_grad[0] else None
+        return dz, None, dW1, db1, dW2, db2, None
+
+
+class _LocallyLinearStep(torch.autograd.Function):
+    """z' = z + dt * sum_p phi_p C_p(z), the Euler step of `LocallyLinear`, fused, for a small state.
+
+    C(z) = softmax(Wg z + cg) @ Mv are the per-particle coefficients [A^T; b^T; sigma^T]
+    (N, P, n_z) and phi = [z, 1, v] (N, P). For n_z < n_linear this is cheaper than the outer
+    product form (N x P x n_z instead of N x n_linear x P elements per step).
+    z (N, n_z), v (N, n_v), Wg (n_m, n_z), cg (n_m), Mv (n_m, P * n_z) with P = n_z + 1 + n_v.
+    """
+
+    @staticmethod
+    def forward(ctx, z, v, Wg, cg, Mv, dt: float):  # type: ignore[override]
+        N, n_z = z.shape
+        alpha = torch.softmax(torch.addmm(cg, z, Wg.t()), dim=-1)  # (N, n_m)
+        C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
+        phi = torch.cat([z, torch.ones(N, 1, dtype=z.dtype), v], dim=1)  # (N, P)
+        z_new = torch.bmm(phi.unsqueeze(1), C).view(N, n_z).mul_(dt).add_(z)
+        ctx.dt = dt
+        ctx.save_for_backward(z, alpha, phi, C, Wg, Mv)
+        return z_new
+
+    @staticmethod
+    def backward(ctx, gz):  # type: ignore[override]
+        z, alpha, phi, C, Wg, Mv = ctx.saved_tensors
+        dt = ctx.dt
+        N, n_z = z.shape
+        gzd = gz * dt
+        g_C = (phi.unsqueeze(2) * gzd.unsqueeze(1)).view(N, -1)  # (N, P * n_z)
+        g_phi = torch.bmm(C, gzd.unsqueeze(2)).view(N, -1)  # (N, P)
+        dMv = alpha.t() @ g_C
+        g_alpha = g_C @ Mv.t()  # (N, n_m)
+        g_logit = alpha * (g_alpha - (g_alpha * alpha).sum(1, keepdim=True))  # softmax backward
+        dWg = g_logit.t() @ z
+        dcg = g_logit.sum(0)
+        dz = torch.addmm(gz + g_phi[:, :n_z], g_logit, Wg)
+        dv = g_phi[:, n_z + 1:]
+        return dz, dv, dWg, dcg, dMv, None
+
+
+class GaussianDecoder(nn.Module):
+    """Generative net p(x | z) = N(mu(z), diag(sigma(z)^2)), z -> tanh(n_hidden) -> (mu, log sigma)."""
+
+    def __init__(self, n_z: int, n_x: int, n_hidden: int, log_std_min: float, generator: torch.Generator):
+        super().__init__()
+        self.n_z, self.n_x, self.log_std_min = n_z, n_x, float(log_std_min)
+        self.l1 = init_linear_(nn.Linear(n_z, n_hidden), generator)
+        self.l2 = init_linear_(nn.Linear(n_hidden, 2 * n_x), generator)
+
+    def forward(self, z: Tensor, detach_params: bool = False) -> tuple[Tensor, Tensor]:
+        """z (..., n_z) -> mean (..., n_x), log-std (..., n_x) (autograd; any leading shape).
+        `detach_params` evaluates with constant weights (gradients reach z only)."""
+        W1, b1, W2, b2 = self.l1.weight, self.l1.bias, self.l2.weight, self.l2.bias
+        if detach_params:
+            W1, b1, W2, b2 = W1.detach(), b1.detach(), W2.detach(), b2.detach()
+        out = F.linear(torch.tanh(F.linear(z, W1, b1)), W2, b2)
+        mu, ls = out.split(self.n_x, dim=-1)
+        return mu, ls.clamp_min(self.log_std_min)
+
+    def mean(self, z: Tensor, index: Tensor | None = None) -> Tensor:
+        """Decoded mean (..., n_x), or only the outputs `index` (..., len(index)) (cheap)."""
+        hid = torch.tanh(self.l1(z))
+        if index is None:
+            return F.linear(hid, self.l2.weight[: self.n_x], self.l2.bias[: self.n_x])
+        return F.linear(hid, self.l2.weight[index], self.l2.bias[index])
+
+    def nll(self, z: Tensor, x: Tensor) -> Tensor:
+        """Fused -log p(x | z): z (B, L, n_z), x (B, n_x) -> (B, L)."""
+        return _GaussianNLL.apply(z.contiguous(), x, self.l1.weight, self.l1.bias, self.l2.weight,
+                                  self.l2.bias, self.log_std_min)
+
+    def nll_reference(self, z: Tensor, x: Tensor) -> Tensor:
+        """The same quantity composed from autograd ops (used to check the fused version)."""
+        mu, ls = self(z)
+        r = (x.unsqueeze(1) - mu) * torch.exp(-ls)
+        return (0.5 * r * r + ls).sum(-1) + 0.5 * self.n_x * LOG_2PI
+
+
+class BackwardRNN(nn.Module):
+    """APIAE inference net: a tanh RNN run from the last frame to the first.
+
+    h_t = tanh(W x_t + U h_{t+1} + c) summarises x_{t:T}. q0 = N(mu(h_1), diag(exp(logvar(h_1))))
+    and the feed-forward controls u_t = V [h_{t+1}, h_t] + d for t = 1..T-1 (authors' layout).
+    """
+
+    def __init__(self, n_x: int, n_hidden: int, n_z: int, n_u: int, generator: torch.Generator):
+        super().__init__()
+        self.inp = init_linear_(nn.Linear(n_x, n_hidden), generator)
+        self.rec = init_linear_(nn.Linear(n_hidden, n_hidden, bias=False), generator)
+        self.mu0 = init_linear_(nn.Linear(n_hidden, n_z), generator)
+        self.logvar0 = init_linear_(nn.Linear(n_hidden, n_z), generator)
+        self.uff = init_linear_(nn.Linear(2 * n_hidden, n_u), generator)
+
+    def forward(self, xn: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """xn (B, T, n_x) normalised -> mu0 (B, n_z), var0 (B, n_z), uff (B, T-1, n_u)."""
+        B, T, _ = xn.shape
+        pre = self.inp(xn)  # (B, T, H): the input projection of all steps in one matmul
+        hs: list[Tensor] = [pre[:, 0]] * T
+        hk = torch.tanh(pre[:, T - 1])
+        hs[T - 1] = hk
+        for t in range(T - 2, -1, -1):
+            hk = torch.tanh(pre[:, t] + self.rec(hk))
+            hs[t] = hk
+        H = torch.stack(hs, dim=1)  # (B, T, H)
+        mu0 = self.mu0(H[:, 0])
+        var0 = torch.exp(self.logvar0(H[:, 0])) + 1e-9
+        uff = self.uff(torch.cat([H[:, 1:], H[:, :-1]], dim=-1))  # (B, T-1, n_u)
+        return mu0, var0, uff

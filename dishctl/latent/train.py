@@ -1,0 +1,356 @@
+"""Fitting an internal model (DISH's APIAE or a baseline) on training windows, and its diagnostics.
+
+The loop (`fit`) reads top to bottom: normalise the windows once, then per epoch shuffle, take
+optimiser steps on batches of windows (each model supplies `loss(batch)`), measure windows/s, and
+every `eval_every` epochs evaluate the held-out windows (ELBO for DISH, reconstruction RMS for all)
+with a fixed-seed generator, so curve points are comparable. A resumable checkpoint is written
+every `checkpoint_every` epochs. Plots (`plot_*`) draw the training curve, the latent states of
+held-out windows coloured by the measured yaw rate, and open-loop model rollouts of the root path
+coloured by the command (the paper's Fig. latent).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dishctl.errors import DataError
+from dishctl.latent.apiae import DishModel
+from dishctl.latent.base import InternalModel
+from dishctl.latent.baselines import SASModel, SHSModel, ZAZModel
+from dishctl.latent.config import FitLatentConfig
+from dishctl.latent.io import ModelMeta
+from dishctl.latent.rollouts import WindowSet
+
+ProgressFn = Callable[..., None]
+
+
+@dataclass
+class Batch:
+    """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a)."""
+
+    xn: Tensor
+    h: Tensor
+    a_n: Tensor
+
+
+class WindowTensors:
+    """A WindowSet as normalised torch tensors (normalised once, sliced per batch)."""
+
+    def __init__(self, ws: WindowSet, model: InternalModel, device: str = "cpu"):
+        x = torch.as_tensor(ws.x, dtype=torch.float32)
+        self.xn = ((x - model.x_mean.cpu()) / model.x_std.cpu()).to(device)
+        self.h = torch.as_tensor(ws.h, dtype=torch.float32).to(device)
+        a = torch.as_tensor(ws.a, dtype=torch.float32)
+        a_mean = getattr(model, "a_mean", None)
+        self.a_n = ((a - a_mean.cpu()) / model.a_std.cpu()).to(device) if a_mean is not None else a.to(device)
+
+    def __len__(self) -> int:
+        return int(self.xn.shape[0])
+
+    def batch(self, idx: Tensor | slice) -> Batch:
+        return Batch(self.xn[idx], self.h[idx], self.a_n[idx])
+
+
+def make_model(cfg: FitLatentConfig, meta: ModelMeta, seed: int | None = None) -> InternalModel:
+    """A fresh model of kind cfg.model (same dt for all)."""
+    seed = cfg.seed if seed is None else seed
+    if cfg.model == "dish":
+        return DishModel(cfg.apiae, meta, seed=seed)
+    cls = {"sas": SASModel, "shs": SHSModel, "zaz": ZAZModel}[cfg.model]
+    return cls(cfg.baseline, meta, dt=cfg.apiae.dt, seed=seed)
+
+
+@dataclass
+class FitResult:
+    model: InternalModel
+    curve: list[dict[str, float]]
+    metrics: dict[str, Any]
+    held: WindowSet
+    train: WindowSet
+    stopped: str = "epochs"
+
+
+def _check_windows(ws: WindowSet, cfg: FitLatentConfig, what: str) -> None:
+    if len(ws) == 0:
+        raise DataError(f"{what}: no windows")
+    if cfg.model == "dish" and ws.K != cfg.apiae.K:
+        raise DataError(f"{what}: windows have K={ws.K} steps, the model is configured for K={cfg.apiae.K}")
+    if abs(ws.dt - cfg.apiae.dt) > 1e-9:
+        raise DataError(f"{what}: windows have dt={ws.dt} s, the model is configured for dt={cfg.apiae.dt} s")
+    for name in ("x", "h", "a"):
+        if not np.isfinite(getattr(ws, name)).all():
+            raise DataError(f"{what}: {name} holds NaN/inf")
+
+
+def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: int = 256) -> dict[str, float]:
+    """Held-out metrics averaged over `data` (window-weighted), with a generator seeded by `seed`."""
+    gen = torch.Generator().manual_seed(int(seed))
+    acc: dict[str, float] = {}
+    n = len(data)
+    model.eval()
+    with torch.no_grad():
+        for i in range(0, n, batch_size):
+            b = data.batch(slice(i, i + batch_size))
+            w = b.xn.shape[0] / n
+            for k, v in model.evaluate(b, gen).items():
+                # RMS values are averaged as mean squares
+                acc[k] = acc.get(k, 0.0) + w * (v * v if "rms" in k else v)
+    model.train()
+    return {k: (math.sqrt(v) if "rms" in k else v) for k, v in acc.items()}
+
+
+def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, epoch: int,
+                curve: list[dict[str, float]], gen: torch.Generator, elapsed: float) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "elapsed": elapsed,
+                "curve": json.dumps(curve), "gen": gen.get_state()}, tmp)
+    tmp.replace(path)
+
+
+def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
+        checkpoint: str | Path | None = None, model: InternalModel | None = None) -> FitResult:
+    """Fit cfg.model on `train`, evaluating on `held`. Resumes from `checkpoint` if it exists."""
+    _check_windows(train, cfg, "training windows")
+    _check_windows(held, cfg, "held-out windows")
+    torch.set_num_threads(cfg.num_threads)
+    device = cfg.device
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if model is None:
+        model = make_model(cfg, train.meta)
+        model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
+    model.to(device)
+    if cfg.max_windows is not None and len(train) > cfg.max_windows:
+        train = train.subset(np.sort(np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_windows]))
+    tr = WindowTensors(train, model, device)
+    ho_idx = np.random.default_rng(cfg.seed + 1).permutation(len(held))[: cfg.eval_windows]
+    ho = WindowTensors(held.subset(np.sort(ho_idx)), model, device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    curve: list[dict[str, float]] = []
+    start_epoch, elapsed = 0, 0.0
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if ckpt is not None and ckpt.is_file():
+        st = torch.load(ckpt, map_location="cpu", weights_only=True)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        start_epoch, elapsed = int(st["epoch"]), float(st["elapsed"])
+        curve = json.loads(st["curve"])
+        gen.set_state(st["gen"])
+
+    n, B = len(tr), min(cfg.batch_size, len(tr))
+    stopped = "epochs"
+    t_start = time.perf_counter() - elapsed
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        perm = torch.randperm(n, generator=gen)
+        sums: dict[str, float] = {}
+        steps = skipped = 0
+        for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
+            batch = tr.batch(perm[i:i + B].to(device))
+            loss, stats = model.loss(batch, gen)
+            if not torch.isfinite(loss):
+                skipped += 1
+                continue
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            steps += 1
+            for k, v in stats.items():
+                sums[k] = sums.get(k, 0.0) + v
+        if steps == 0:
+            raise DataError(f"epoch {epoch + 1}: every batch gave a non-finite loss; the model diverged")
+        dt_epoch = time.perf_counter() - t0
+        row: dict[str, float] = {"epoch": epoch + 1, **{f"train_{k}": v / steps for k, v in sums.items()},
+                                 "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch,
+                                 "skipped_batches": skipped}
+        last = epoch + 1 == cfg.epochs
+        over_time = cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds
+        if (epoch + 1) % cfg.eval_every == 0 or last or over_time or epoch == start_epoch:
+            row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
+        curve.append(row)
+        if progress is not None:
+            info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s") if k in row}
+            progress(epoch + 1, cfg.epochs, "fit-latent", **info)
+        if ckpt is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or last or over_time):
+            _save_state(ckpt, model, opt, epoch + 1, curve, gen, time.perf_counter() - t_start)
+        if over_time:
+            stopped = "max_seconds"
+            break
+    final = evaluate(model, ho, seed=cfg.seed + 12345)
+    wps = [r["windows_per_s"] for r in curve]
+    metrics = {
+        "model": cfg.model, "epochs": int(curve[-1]["epoch"]) if curve else 0, "stopped": stopped,
+        "train_windows": len(train), "held_windows": len(ho), **{f"held_{k}": v for k, v in final.items()},
+        "windows_per_s_median": float(np.median(wps)) if wps else 0.0,
+    }
+    return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+
+
+# ----------------------------------------------------------------------------- rollouts & plots
+def root_path(root_motion: np.ndarray, dt: float, pose0: np.ndarray | None = None) -> np.ndarray:
+    """Integrate the planar root pose from root motion (T, N, 3) = (v_fwd, v_left, yaw_rate):
+    yaw += yaw_rate dt; (X, Y) += R(yaw) (v_fwd, v_left) dt. Returns (T+1, N, 3) (X, Y, yaw)."""
+    T, N, _ = root_motion.shape
+    pose = np.zeros((T + 1, N, 3)) if pose0 is None else np.repeat(np.asarray(pose0, float)[None], T + 1, 0)
+    for k in range(T):
+        X, Y, yaw = pose[k, :, 0], pose[k, :, 1], pose[k, :, 2]
+        v, vl, w = root_motion[k, :, 0], root_motion[k, :, 1], root_motion[k, :, 2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        pose[k + 1, :, 0] = X + (c * v - s * vl) * dt
+        pose[k + 1, :, 1] = Y + (s * v + c * vl) * dt
+        pose[k + 1, :, 2] = yaw + w * dt
+    return pose
+
+
+@torch.no_grad()
+def open_loop(model: InternalModel, x_hist: np.ndarray | Tensor, u_seq: np.ndarray | Tensor, n: int,
+              generator: torch.Generator | None = None, noise: bool = True,
+              h_hist: np.ndarray | Tensor | None = None) -> Tensor:
+    """Open-loop model rollout: n particles from `x_hist` (T, n_x), then one step per control in
+    u_seq (S, n_u). Returns the states (S+1, n, n_state)."""
+    state = model.initial_state(torch.as_tensor(x_hist, dtype=torch.float32), n, generator,
+                                **({"h_hist": torch.as_tensor(h_hist, dtype=torch.float32)} if h_hist is not None else {}))
+    u_seq = torch.as_tensor(u_seq, dtype=torch.float32)
+    out = [state]
+    for k in range(u_seq.shape[0]):
+        eps = torch.randn(n, model.n_noise, generator=generator) if (noise and model.n_noise) else None
+        state = model.step(state, u_seq[k].expand(n, -1), eps)
+        out.append(state)
+    return torch.stack(out)
+
+
+def _yaw_rate_of_windows(ws: WindowSet) -> np.ndarray:
+    """Measured yaw rate (W, K), averaged over each window (a 1 s moving average at K=10, dt=0.1)."""
+    idx, sign = np.asarray(ws.meta.root_motion_index), np.asarray(ws.meta.root_motion_sign)
+    w = ws.x[..., idx[2]] * sign[2]
+    return np.repeat(w.mean(1, keepdims=True), ws.K, axis=1)
+
+
+def plot_curve(curve: list[dict[str, float]], path: str | Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in curve]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    key = "train_elbo" if "train_elbo" in curve[0] else "train_loss"
+    axes[0].plot(ep, [r[key] for r in curve], label=key)
+    he = [(r["epoch"], r["held_elbo"]) for r in curve if "held_elbo" in r]
+    if he:
+        axes[0].plot(*zip(*he), "o-", label="held_elbo")
+    axes[0].set_xlabel("epoch")
+    axes[0].legend()
+    hr = [(r["epoch"], r["held_recon_rms"]) for r in curve if "held_recon_rms" in r]
+    if hr:
+        axes[1].plot(*zip(*hr), "o-")
+    axes[1].set_xlabel("epoch")
+    axes[1].set_ylabel("held-out recon RMS (fraction of std)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_latent(model: InternalModel, held: WindowSet, path: str | Path, seed: int = 0, max_windows: int = 400,
+                title: str = "") -> None:
+    """Latent states of held-out windows in 3-D, coloured by the measured yaw rate (paper Fig. latent a/b).
+    Models without a latent (sas', shs') show the first 3 principal components of their state."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sub = held.subset(np.arange(min(len(held), max_windows)))
+    data = WindowTensors(sub, model)
+    gen = torch.Generator().manual_seed(seed)
+    zs = []
+    for i in range(0, len(data), 128):
+        zs.append(model.latent(data.batch(slice(i, i + 128)), gen))
+    z = torch.cat(zs).reshape(-1, zs[0].shape[-1]).numpy()
+    label = "latent z"
+    if z.shape[1] > 3:
+        zc = z - z.mean(0)
+        _, _, vt = np.linalg.svd(zc, full_matrices=False)
+        z, label = zc @ vt[:3].T, "state PCA"
+    c = _yaw_rate_of_windows(sub).reshape(-1)
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    sc = ax.scatter(z[:, 0], z[:, 1], z[:, 2] if z.shape[1] > 2 else np.zeros(len(z)), c=c, cmap="coolwarm", s=3)
+    fig.colorbar(sc, ax=ax, shrink=0.7, label="measured yaw rate [rad/s] (1 s mean)")
+    ax.set_title(title or f"{model.kind}: {label} of held-out windows")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_rollouts(model: InternalModel, held: WindowSet, path: str | Path, h_values: list[float],
+                  seconds: float = 5.0, n_starts: int = 9, seed: int = 0, title: str = "") -> dict[str, float]:
+    """Open-loop model rollouts of the root path in the horizontal plane, coloured by a constant h
+    (paper Fig. latent c/d). Action-driven models roll out under a constant random action per path.
+    Returns the mean final yaw per h (a summary of the command's effect)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gen = torch.Generator().manual_seed(seed)
+    steps = int(round(seconds / model.dt))
+    starts = np.linspace(0, len(held) - 1, min(n_starts, len(held))).astype(int)
+    fig, ax = plt.subplots(figsize=(6, 5.5))
+    cmap = plt.get_cmap("coolwarm")
+    summary: dict[str, float] = {}
+    hmin, hmax = min(h_values), max(h_values)
+    for hv in h_values:
+        finals = []
+        for i in starts:
+            if model.control == "h":
+                u = np.full((steps, model.n_u), hv, dtype=np.float32)
+            else:
+                rng = np.random.default_rng(seed + int(i))
+                a = held.a_mean + 0.5 * held.a_std * rng.standard_normal(held.a_mean.shape)
+                u = np.repeat(a[None].astype(np.float32), steps, 0)
+            states = open_loop(model, held.x[i], u, 1, gen)  # (S+1, 1, n_state)
+            rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
+            pose = root_path(rm[:-1], model.dt)
+            finals.append(pose[-1, 0, 2])
+            colour = cmap((hv - hmin) / (hmax - hmin + 1e-9)) if model.control == "h" else None
+            ax.plot(pose[:, 0, 0], pose[:, 0, 1], color=colour, lw=1)
+        summary[f"final_yaw_h={hv:g}"] = float(np.mean(finals))
+        if model.control != "h":
+            break  # no command: one set of paths
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    if model.control == "h":
+        sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(hmin, hmax))
+        fig.colorbar(sm, ax=ax, label="command h")
+    ax.set_title(title or f"{model.kind}: open-loop root paths, {seconds:g} s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return summary
+
+
+def write_curve_csv(curve: list[dict[str, float]], path: str | Path) -> None:
+    keys: list[str] = []
+    for r in curve:
+        keys += [k for k in r if k not in keys]
+    with open(path, "w") as f:
+        f.write(",".join(keys) + "\n")
+        for r in curve:
+            f.write(",".join("" if k not in r else f"{r[k]:.6g}" for k in keys) + "\n")
+
+
+__all__ = ["Batch", "WindowTensors", "make_model", "fit", "FitResult", "evaluate", "root_path", "open_loop",
+           "plot_curve", "plot_latent", "plot_rollouts", "write_curve_csv"]

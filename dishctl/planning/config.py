@@ -1,0 +1,97 @@
+"""Config models of the planning subpackage: the particle-filter planner (Algorithm 1), the
+receding-horizon controller, and the `evaluate` / `navigate` stages.
+
+Defaults are the paper's (Sec. 3.3, Sec. 4, App. "High-level Planning"): 1024 particles, a 5 s
+plan of K_plan = 50 steps of dt = 0.1 s, replanned at 1 Hz for trajectory following and 4 Hz for
+navigation, first command applied.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from dishctl._base import StrictModel
+
+
+class PlannerConfig(StrictModel):
+    """Particle-filter planner in the internal model's state space (Algorithm 1)."""
+
+    n_particles: int = Field(1024, gt=0, description="N_particle: number of particles (paper: 1024).")
+    n_infer: int | None = Field(None, gt=0, description="Particles drawn from the model's inference q(z | x_hist), then resampled uniformly up to n_particles (None = n_particles; the DISH inference costs R passes over the window per particle).")
+    horizon: int = Field(50, gt=0, description="K_plan: planning horizon in model steps of dt (50 x 0.1 s = 5 s); 1 = greedy.")
+    iterations: int = Field(1, gt=0, description="Passes of the filter, each around the previous weighted-mean plan (>1 = adaptive path integral).")
+    resample: bool = Field(True, description="Resample particles when the effective sample size drops (False = cross-entropy-like weighting only).")
+    ess_threshold: float = Field(0.5, gt=0, le=1, description="Resample when ESS < ess_threshold * n_particles.")
+    hold_steps: int | None = Field(None, gt=0, description="Model steps each sampled exploration noise is held in the plan; None = as long as the controller holds a command (round(1 / (replan_hz dt))), 1 outside a controller. Alg. 1 draws a fresh w every step; then the weighted first noise of one 0.1 s step barely correlates with the return while the controller holds it for 1 s (unicycle arcs at 1 Hz, 1024 particles: 0.03-1.4 m RMS with per-step noise, 0.01-0.04 m held).")
+    noise_scale: float = Field(1.0, gt=0, description="Std of the exploration noise w added to the nominal control (the N(h, I) prior of Eq. proposal); for action-searching models (control 'a') in units of the model's action std a_std.")
+    temperature: float = Field(1.0, gt=0, description="lambda: particle weights are multiplied by exp(r_k / lambda) (paper: 1).")
+    model_noise: bool = Field(False, description="Also feed the model's own standard-normal process noise dw to step (the exploration noise already enters through h).")
+    warm_start: bool = Field(True, description="Centre the next plan's exploration on the previous plan shifted by the elapsed time (otherwise on zero).")
+    u_bound: float | None = Field(None, gt=0, description="Clamp a searched command h to [-u_bound, u_bound] (None = no clamp); action-searching models are not clamped.")
+    n_paths_kept: int = Field(16, ge=0, description="How many sampled particle paths to keep per plan for plots.")
+    device: str = Field("cpu", description="Torch device of the planning computation.")
+
+    def greedy(self) -> "PlannerConfig":
+        """The no-planning baseline: a horizon of one step and a near-zero temperature, so the
+        command is the particle with the best one-step reward (argmax of r_1), no warm start."""
+        return self.model_copy(update=dict(horizon=1, iterations=1, temperature=1e-3, warm_start=False, resample=False))
+
+
+class ControllerConfig(StrictModel):
+    """Receding-horizon hierarchical control: plan at a low rate, run pi(a|s,h) at 30 Hz in between."""
+
+    replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz (paper: 1 for trajectory following, 4 for navigation).")
+    history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")
+    apply_sequence: bool = Field(False, description="Between replans apply the plan's successive controls at each model step instead of holding the first (used for action-searching models sas'/zaz').")
+    stop_on_fall: bool = Field(True, description="End the episode when the humanoid falls.")
+    stop_on_collision: bool = Field(False, description="End the episode at the first obstacle contact.")
+    keep_plans: bool = Field(True, description="Record every plan's mean path (and a few particle paths) in the episode result.")
+
+
+class EvaluateConfig(StrictModel):
+    """`dishctl evaluate`: trajectory following (Table Comp1 / Comp2) on the physics humanoid."""
+
+    models: list[Literal["dish", "sas", "shs", "zaz"]] = Field(
+        default_factory=lambda: ["dish", "sas", "shs", "zaz"],
+        description="Internal models to evaluate; those without an artifact for the iteration are skipped and reported.",
+    )
+    tasks: list[Literal["left", "straight", "right"]] = Field(
+        default_factory=lambda: ["left", "straight", "right"], description="Trajectory-following tasks (reference clips)."
+    )
+    episodes: int = Field(3, gt=0, description="Episodes per (model, task); the tables report mean and spread.")
+    episode_s: float = Field(10.0, gt=0, description="Episode length in seconds.")
+    seed: int = Field(0, description="Base seed; episode e of task t uses seed + 1000 * t + e.")
+    recon_window: int = Field(10, gt=0, description="Model steps of open-loop reconstruction per window for the reconstruction RMS.")
+    planner: PlannerConfig = Field(
+        default_factory=lambda: PlannerConfig(u_bound=1.5),
+        description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with).",
+    )
+    controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig(replan_hz=1.0), description="Controller settings (1 Hz replanning).")
+    plots: bool = Field(True, description="Write plots of reference, planned and executed paths.")
+
+
+class NavigateConfig(StrictModel):
+    """`dishctl navigate`: reach a goal through a map's obstacles with the navigation reward."""
+
+    map: str = Field("bugtrap", description="Map YAML path, or a bare name resolved against configs/maps/.")
+    model: Literal["dish", "sas", "shs", "zaz"] = Field("dish", description="Internal model to plan with.")
+    planner_kind: Literal["particle", "greedy"] = Field("particle", description="'particle' = Algorithm 1 with the full horizon; 'greedy' = horizon of one step (no-planning baseline).")
+    episodes: int = Field(1, gt=0, description="Episodes (seeds seed .. seed+episodes-1).")
+    seed: int = Field(0, description="Base seed.")
+    crash_penalty: float = Field(1e5, ge=0, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
+    reach_bonus: float = Field(1e4, ge=0, description="Reward bonus for a planned position inside the goal radius (paper: 1e4).")
+    bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
+    planner: PlannerConfig = Field(
+        default_factory=lambda: PlannerConfig(temperature=10.0, u_bound=1.5),
+        description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 10: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "
+        "(tens of m^2) collapses the weights within a few steps and resampling turns greedy "
+        "(measured on the bug trap with the analytic unicycle: 1/3 escapes at lambda = 1, 10/10 at lambda = 10).",
+    )
+    controller: ControllerConfig = Field(
+        default_factory=lambda: ControllerConfig(replan_hz=4.0, stop_on_collision=False),
+        description="Controller settings (4 Hz replanning).",
+    )
+    video: bool = Field(False, description="Render an mp4 with pybullet's headless camera.")
+    video_fps: int = Field(30, gt=0, description="Video frame rate.")

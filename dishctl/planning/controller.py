@@ -1,0 +1,201 @@
+"""Receding-horizon hierarchical control (Sec. 4, App. "High-level Planning").
+
+The high level plans a 5 s future with the internal model at `replan_hz` (1 Hz for trajectory
+following, 4 Hz for navigation) and hands the first planned command to the low level, which runs
+at the plant's control rate (30 Hz for the humanoid) in between. The loop only talks to a *plant*:
+
+    plant.control_dt                 seconds per low-level step
+    plant.pose() -> (3,)             planar root pose (X, Y, yaw)
+    plant.features() -> (n_x,)       the model's raw features x of the current state
+    plant.step(u) -> dict            one low-level step under command (or action) u;
+                                     keys 'fell' and 'collision' (bool)
+
+`HumanoidPlant` (in `dishctl.planning.scene`) wraps the physics humanoid and pi(a|s,h);
+`dishctl.planning.analytic.UnicyclePlant` is the analytic stand-in used in tests.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+
+from dishctl.latent.base import InternalModel
+from dishctl.planning.config import ControllerConfig, PlannerConfig
+from dishctl.planning.planner import ParticlePlanner, Plan, shift_controls
+from dishctl.planning.rewards import TaskReward
+
+
+class Plant(Protocol):
+    control_dt: float
+
+    def pose(self) -> np.ndarray: ...
+
+    def features(self) -> np.ndarray: ...
+
+    def step(self, u: np.ndarray) -> dict: ...
+
+
+@dataclass
+class PlanRecord:
+    """One replanning: time t [s], the pose it started from, and the planned mean path."""
+
+    t: float
+    pose: np.ndarray  # (3,)
+    path: np.ndarray  # (K+1, 3)
+    samples: np.ndarray  # (S, K+1, 2)
+    u: np.ndarray  # (K, n_u)
+    expected_return: float
+    ess_min: float
+
+
+@dataclass
+class EpisodeResult:
+    """What an episode of hierarchical control produced.
+
+    t: (T,) times of the executed poses; poses: (T, 3) executed (X, Y, yaw), row 0 = start.
+    commands: (T-1, n_u) the command held at each low-level step; contacts (T-1,) obstacle contact
+    after each step, and `collisions` the number of contact events (steps where contact begins).
+    features: (M, n_x) the model features sampled every model step dt, with feature_u (M, n_u)
+    the command applied at those steps (for reconstruction metrics).
+    plans: every replanning. reference: (R, 2) reference path (trajectory following) or None.
+    """
+
+    t: np.ndarray
+    poses: np.ndarray
+    commands: np.ndarray
+    features: np.ndarray
+    feature_u: np.ndarray
+    plans: list[PlanRecord]
+    contacts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (T-1,) obstacle contact per step
+    fell: bool = False
+    fall_time: float | None = None
+    collisions: int = 0
+    reached: bool = False
+    time_to_goal: float | None = None
+    plan_seconds: float = 0.0
+    reference: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+    def path_length(self) -> float:
+        d = np.diff(self.poses[:, :2], axis=0)
+        return float(np.linalg.norm(d, axis=1).sum())
+
+
+class HierarchicalController:
+    """Plan with `ParticlePlanner` every 1/replan_hz seconds, hold the command in between."""
+
+    def __init__(
+        self,
+        model: InternalModel,
+        planner_cfg: PlannerConfig | None = None,
+        ctrl_cfg: ControllerConfig | None = None,
+        generator: torch.Generator | None = None,
+    ):
+        self.model = model
+        self.pcfg = planner_cfg or PlannerConfig()
+        self.ccfg = ctrl_cfg or ControllerConfig()
+        self.planner = ParticlePlanner(model, self.pcfg, generator)
+        # Models whose inference conditions on the applied commands (DISH) get them.
+        self._pass_h = "h_hist" in inspect.signature(model.initial_state).parameters
+
+    def run(
+        self,
+        plant: Plant,
+        reward: TaskReward,
+        duration: float,
+        goal: np.ndarray | None = None,
+        goal_radius: float = 0.0,
+        reference: np.ndarray | None = None,
+        on_step: Callable[[float, Plant], None] | None = None,
+    ) -> EpisodeResult:
+        """Run one episode of `duration` seconds (or until the goal is reached / a fall /
+        a collision, as configured). `reward.at(t)` anchors the reward at each replanning."""
+        import time as _time
+
+        cdt, mdt = float(plant.control_dt), float(self.model.dt)
+        n_steps = int(round(duration / cdt))
+        steps_per_model = max(1, int(round(mdt / cdt)))
+        replan_period = 1.0 / self.ccfg.replan_hz
+        n_u = self.model.n_u
+        # The plan holds each sampled command as long as we will hold it (unless configured).
+        hold = self.pcfg.hold_steps or max(1, int(round(replan_period / mdt)))
+        if self.ccfg.apply_sequence:
+            hold = self.pcfg.hold_steps or 1
+
+        poses = [plant.pose()]
+        ts = [0.0]
+        commands: list[np.ndarray] = []
+        contacts: list[bool] = []
+        feats = [plant.features()]
+        feat_u: list[np.ndarray] = []
+        plans: list[PlanRecord] = []
+        res = EpisodeResult(np.zeros(0), np.zeros((0, 3)), np.zeros((0, n_u)), np.zeros((0, 0)), np.zeros((0, n_u)), plans, reference=reference)
+
+        current: Plan | None = None
+        t_plan = 0.0  # time of the last plan
+        next_plan = 0.0
+        u_apply = np.zeros(n_u, dtype=np.float32)
+        plan_s = 0.0
+        for i in range(n_steps):
+            t = i * cdt
+            if t + 1e-9 >= next_plan:
+                nominal = None
+                if current is not None and self.pcfg.warm_start:
+                    nominal = shift_controls(current.u, (t - t_plan) / mdt)
+                T = min(self.ccfg.history_steps, len(feats))
+                x_hist = np.asarray(feats[-T:], dtype=np.float32)  # (T, n_x)
+                h_hist = None
+                if self._pass_h:
+                    # feat_u[j] was applied from feats[j] to feats[j+1]; the last row is unused
+                    hu = feat_u[len(feats) - T :] + [u_apply]
+                    h_hist = np.asarray(hu, dtype=np.float32).reshape(T, n_u)
+                t0 = _time.perf_counter()
+                current = self.planner.plan(x_hist, poses[-1], reward.at(t), nominal, hold, h_hist)
+                plan_s += _time.perf_counter() - t0
+                t_plan = t
+                next_plan += replan_period
+                if self.ccfg.keep_plans:
+                    plans.append(PlanRecord(t, poses[-1].copy(), current.path, current.samples, current.u, current.expected_return, current.ess_min))
+            if self.ccfg.apply_sequence:
+                j = min(int((t - t_plan + 1e-9) / mdt), current.u.shape[0] - 1)
+                u_apply = current.u[j]
+            else:
+                u_apply = current.u[0]
+            info = plant.step(np.asarray(u_apply, dtype=np.float32))
+            commands.append(np.asarray(u_apply, dtype=np.float32).copy())
+            poses.append(plant.pose())
+            ts.append((i + 1) * cdt)
+            if (i + 1) % steps_per_model == 0:
+                feats.append(plant.features())
+                feat_u.append(np.asarray(u_apply, dtype=np.float32).copy())
+            if on_step is not None:
+                on_step((i + 1) * cdt, plant)
+            contacts.append(bool(info.get("collision")))
+            if contacts[-1] and (len(contacts) == 1 or not contacts[-2]):
+                res.collisions += 1  # contact events, not steps in contact
+            if info.get("fell") and not res.fell:
+                res.fell, res.fall_time = True, (i + 1) * cdt
+                if self.ccfg.stop_on_fall:
+                    break
+            if info.get("collision") and self.ccfg.stop_on_collision:
+                break
+            if goal is not None and np.linalg.norm(poses[-1][:2] - np.asarray(goal)) < goal_radius:
+                res.reached, res.time_to_goal = True, (i + 1) * cdt
+                break
+
+        res.t = np.asarray(ts)
+        res.poses = np.asarray(poses)
+        res.commands = np.asarray(commands, dtype=np.float32).reshape(-1, n_u)
+        res.features = np.asarray(feats, dtype=np.float32)
+        res.feature_u = np.asarray(feat_u, dtype=np.float32).reshape(-1, n_u)
+        res.contacts = np.asarray(contacts, dtype=bool)
+        res.plan_seconds = plan_s
+        return res

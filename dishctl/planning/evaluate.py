@@ -1,0 +1,324 @@
+"""Trajectory following with the hierarchical controller (Sec. 4.2, Table Comp1 and App. Table Comp2).
+
+For each internal model and each task (left / straight / right), episodes run the full
+controller on the plant (the physics humanoid under pi(a|s,h), or any plant of controller.py):
+the planner follows the task reference's horizontal root path with r_k = -|p_ref_k - p_k|^2,
+replanning at 1 Hz. Per episode we measure (metres, RMS over time):
+
+    ref_true   |p_ref(t) - p_true(t)| over the executed episode
+    plan_ref   |p_plan_i(t_i + k dt) - p_ref(t_i + k dt)| over every plan i, k = 1..K_plan
+    plan_true  |p_plan_i(t_i + k dt) - p_true(t_i + k dt)| where the executed path exists
+    recon      open-loop reconstruction of the model features along the episode: from the
+               model's inferred state at the start of each window of W model steps, the model is
+               stepped with the commands (or actions) that were applied and decoded; RMS over the
+               window in units of the model's feature std (raw units for models without one)
+
+'F' marks ref_true / plan_true of a cell in which the humanoid fell (paper: "not able to record
+the true trajectory since the agent kept falling"); the numbers of the part before the fall are
+kept in the JSON. Cells report mean and standard deviation over episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from dishctl.latent.base import InternalModel
+from dishctl.planning.config import EvaluateConfig
+from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
+from dishctl.planning.rewards import TrackingReward
+
+TASKS = {"left": 0, "straight": 1, "right": 2}
+METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
+
+
+def _interp_path(t_query: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Positions (M, 2) of the path p (T, 2) sampled at times t (T,), at times t_query (M,)."""
+    return np.stack([np.interp(t_query, t, p[:, 0]), np.interp(t_query, t, p[:, 1])], axis=1)
+
+
+def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: float) -> dict[str, float]:
+    """ref_true, plan_ref, plan_true RMS [m] of one episode (see the module docstring)."""
+    t_true, p_true = res.t, res.poses[:, :2]
+    t_ref = np.arange(ref.shape[0]) * ref_dt
+    d = _interp_path(t_true, t_ref, ref) - p_true
+    out = {"ref_true": float(np.sqrt(np.mean(np.sum(d * d, axis=1))))}
+    e_ref, e_true = [], []
+    for pr in res.plans:
+        K = pr.path.shape[0] - 1
+        tk = pr.t + np.arange(1, K + 1) * model_dt
+        pk = pr.path[1:, :2]
+        e_ref.append(np.sum((pk - _interp_path(tk, t_ref, ref)) ** 2, axis=1))
+        inside = tk <= t_true[-1] + 1e-9
+        if inside.any():
+            e_true.append(np.sum((pk[inside] - _interp_path(tk[inside], t_true, p_true)) ** 2, axis=1))
+    out["plan_ref"] = float(np.sqrt(np.mean(np.concatenate(e_ref)))) if e_ref else float("nan")
+    out["plan_true"] = float(np.sqrt(np.mean(np.concatenate(e_true)))) if e_true else float("nan")
+    return out
+
+
+@torch.no_grad()
+def reconstruction_rms(
+    model: InternalModel,
+    features: np.ndarray,
+    controls: np.ndarray,
+    window: int = 10,
+    history: int = 10,
+    n_particles: int = 64,
+    generator: torch.Generator | None = None,
+) -> float:
+    """Open-loop reconstruction RMS of features (M, n_x) sampled every model step, driven by
+    `controls` (M-1, n_u) (controls[j] applied from frame j to j+1); see the module docstring."""
+    M = features.shape[0]
+    if M < 2:
+        return float("nan")
+    x = torch.as_tensor(features, dtype=torch.float32)
+    u = torch.as_tensor(controls, dtype=torch.float32).reshape(M - 1, -1)
+    std = getattr(model, "x_std", None)
+    scale = std if isinstance(std, torch.Tensor) and std.numel() == model.n_x else torch.ones(model.n_x)
+    sq, n = 0.0, 0
+    for j in range(0, M - 1, window):
+        lo = max(0, j - history + 1)
+        z = model.initial_state(x[lo : j + 1], n_particles, generator)  # (P, n_state)
+        W = min(window, M - j)
+        for k in range(W):
+            if k > 0:
+                z = model.step(z, u[j + k - 1].expand(z.shape[0], -1), None)
+            e = (model.decode(z).mean(0) - x[j + k]) / scale
+            sq += float((e * e).mean())
+            n += 1
+    return math.sqrt(sq / n)
+
+
+@dataclass
+class EpisodeMetrics:
+    model: str
+    task: str
+    episode: int
+    seed: int
+    fell: bool
+    fall_time: float | None
+    duration: float
+    recon: float
+    ref_true: float
+    plan_ref: float
+    plan_true: float
+    plan_seconds: float
+    n_plans: int
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class EvaluationReport:
+    """All episodes, plus the aggregated tables."""
+
+    episodes: list[EpisodeMetrics]
+    skipped: dict[str, str] = field(default_factory=dict)  # model -> why it was not evaluated
+    results: dict[tuple[str, str, int], EpisodeResult] = field(default_factory=dict)
+
+    def cell(self, model: str, task: str | None) -> dict:
+        """Mean / std / falls of every metric over the episodes of (model, task), or over all
+        tasks of the model when task is None (Table Comp1)."""
+        rows = [e for e in self.episodes if e.model == model and (task is None or e.task == task)]
+        out: dict = {"episodes": len(rows), "falls": int(sum(e.fell for e in rows))}
+        for m in METRICS:
+            v = np.array([getattr(e, m) for e in rows], dtype=float)
+            v = v[np.isfinite(v)]
+            out[m] = float(v.mean()) if v.size else float("nan")
+            out[m + "_std"] = float(v.std()) if v.size else float("nan")
+        out["fell"] = out["falls"] > 0
+        return out
+
+    @property
+    def models(self) -> list[str]:
+        return list(dict.fromkeys(e.model for e in self.episodes))
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(dict.fromkeys(e.task for e in self.episodes))
+
+    def comp1(self) -> list[dict]:
+        """Table Comp1 rows: per model, averaged over the tasks."""
+        return [{"model": m, **self.cell(m, None)} for m in self.models]
+
+    def comp2(self) -> list[dict]:
+        """Table Comp2 rows: per model and task."""
+        return [{"model": m, "task": t, **self.cell(m, t)} for m in self.models for t in self.tasks]
+
+
+def fmt_cell(row: dict, metric: str) -> str:
+    """'mean ± std', or 'F' for a trajectory measured on the humanoid in a cell where it fell."""
+    if metric in ("ref_true", "plan_true") and row["fell"]:
+        return "F"
+    v, s = row[metric], row[metric + "_std"]
+    return "nan" if not np.isfinite(v) else f"{v:.4f} ± {s:.4f}"
+
+
+def run_following_episode(
+    model: InternalModel,
+    plant: Plant,
+    reference: np.ndarray,
+    ref_dt: float,
+    cfg: EvaluateConfig,
+    generator: torch.Generator,
+) -> EpisodeResult:
+    """One trajectory-following episode of cfg.episode_s seconds on an already reset plant."""
+    ccfg = cfg.controller
+    if model.control == "a" and not ccfg.apply_sequence:
+        # action-searching models plan a sequence of actions, not a command held for 1 s
+        ccfg = ccfg.model_copy(update={"apply_sequence": True})
+    ctl = HierarchicalController(model, cfg.planner, ccfg, generator)
+    reward = TrackingReward(reference, ref_dt, model.dt)
+    res = ctl.run(plant, reward, cfg.episode_s, reference=reference)
+    res.info["ref_dt"] = float(ref_dt)
+    return res
+
+
+def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig) -> EpisodeMetrics:
+    err = path_errors(res, res.reference, ref_dt, model.dt)
+    # feature_u holds what the model searched (h, or the action for sas'/zaz') at each model step
+    rec = reconstruction_rms(model, res.features, res.feature_u, window=cfg.recon_window, generator=torch.Generator().manual_seed(seed))
+    return EpisodeMetrics(
+        model=model_name, task=task, episode=episode, seed=seed, fell=res.fell, fall_time=res.fall_time,
+        duration=res.duration, recon=rec, plan_seconds=res.plan_seconds, n_plans=len(res.plans), **err,
+    )  # fmt: skip
+
+
+def evaluate_following(
+    models: dict[str, InternalModel],
+    make_plant: Callable[[str, str, int], tuple[Plant, np.ndarray, float]],
+    cfg: EvaluateConfig,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> EvaluationReport:
+    """Run cfg.episodes episodes of every (model, task).
+
+    `make_plant(model_name, task, seed) -> (plant, reference (R, 2), ref_dt)` resets a plant for
+    the task at the start of an episode and gives the task's reference root path from t = 0
+    (at least episode_s + K_plan dt long). Episode e of task t uses seed cfg.seed + 1000 t + e.
+    """
+    report = EvaluationReport([])
+    total = len(models) * len(cfg.tasks) * cfg.episodes
+    done = 0
+    for name, model in models.items():
+        for task in cfg.tasks:
+            for e in range(cfg.episodes):
+                seed = cfg.seed + 1000 * TASKS[task] + e
+                plant, ref, ref_dt = make_plant(name, task, seed)
+                res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed))
+                report.episodes.append(episode_metrics(name, task, e, seed, model, res, ref_dt, cfg))
+                report.results[(name, task, e)] = res
+                done += 1
+                if progress is not None:
+                    progress(done, total, f"{name}/{task}/{e}")
+    return report
+
+
+def write_report(report: EvaluationReport, out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
+    """comp1.csv, comp2.csv, episodes.csv, metrics.json and (plots) paths_<model>_<task>.png."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+
+    def write_csv(name: str, rows: list[dict], keys: list[str]):
+        p = out / name
+        with p.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("F" if (k in ("ref_true", "plan_true") and r.get("fell")) else r.get(k)) for k in keys})
+        files[name] = p
+
+    stat_keys = [k for m in METRICS for k in (m, m + "_std")]
+    write_csv("comp1.csv", report.comp1(), ["model", "episodes", "falls", *stat_keys])
+    write_csv("comp2.csv", report.comp2(), ["model", "task", "episodes", "falls", *stat_keys])
+    ep_rows = [e.as_dict() for e in report.episodes]
+    with (out / "episodes.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(ep_rows[0]) if ep_rows else ["model"])
+        w.writeheader()
+        w.writerows(ep_rows)
+    files["episodes.csv"] = out / "episodes.csv"
+    metrics = {"comp1": report.comp1(), "comp2": report.comp2(), "episodes": ep_rows, "skipped": report.skipped}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+    files["metrics.json"] = out / "metrics.json"
+    if plots:
+        for m in report.models:
+            for t in report.tasks:
+                eps = [(k, r) for k, r in report.results.items() if k[0] == m and k[1] == t]
+                if eps:
+                    p = out / f"paths_{m}_{t}.png"
+                    plot_following([r for _, r in eps], p, f"{m} / {t}")
+                    files[p.name] = p
+    return files
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(type(o).__name__)
+
+
+def plot_following(results: list[EpisodeResult], path: str | Path, title: str = "") -> Path:
+    """Reference, planned (every replanning) and executed root paths, one panel per episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(results)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.2), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        if r.reference is not None:
+            m = int(round((r.duration + 5.0) / r.info.get("ref_dt", 0.1))) + 1
+            ax.plot(r.reference[:m, 0], r.reference[:m, 1], "k--", lw=1.5, label="reference")
+        for i, pr in enumerate(r.plans):
+            ax.plot(pr.path[:, 0], pr.path[:, 1], color="tab:orange", lw=0.8, alpha=0.7, label="planned" if i == 0 else None)
+        ax.plot(r.poses[:, 0], r.poses[:, 1], color="tab:blue", lw=2, label="executed")
+        if r.fell:
+            ax.plot(*r.poses[-1, :2], "rx", ms=10, mew=2, label=f"fell at {r.fall_time:.1f} s")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("X [m]")
+        ax.set_ylabel("Y [m]")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def humanoid_following(
+    models: dict[str, InternalModel],
+    env,
+    policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    cfg: EvaluateConfig,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> EvaluationReport:
+    """`evaluate_following` on the physics humanoid: each episode resets `env` (a
+    `HumanoidImitationEnv`) on the task's clip at planar pose (0, 0, 0) and a start phase drawn
+    from the episode seed; the reference is that clip's root path from there. Command-searching
+    models drive pi(a|s,h) = `policy`; action-searching ones (sas', zaz') apply their actions."""
+    from dishctl.planning.scene import HumanoidPlant, reference_path, reset_at
+
+    ref_dt = 0.1
+    ref_len = cfg.episode_s + cfg.planner.horizon * ref_dt + 1.0
+
+    def make_plant(name: str, task: str, seed: int):
+        phase = float(np.random.default_rng(seed).random())
+        obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=TASKS[task], phase=phase)
+        ref = reference_path(env, ref_len, ref_dt)
+        control = models[name].control
+        return HumanoidPlant(env, policy if control == "h" else None, obs, info, control=control), ref, ref_dt
+
+    return evaluate_following(models, make_plant, cfg, progress)

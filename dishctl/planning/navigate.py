@@ -1,0 +1,205 @@
+"""Navigation to a goal through a map's obstacles (Sec. 4.3, App. "Navigation Tasks").
+
+The controller plans with the navigation reward r_k = -|p_goal - p_k|^2 - 1e5 is_crashed +
+1e4 is_reached at 4 Hz and runs the plant until the goal disc is reached, the time limit passes,
+or the humanoid falls. `planner_kind='greedy'` is the no-planning baseline (horizon of one step,
+`PlannerConfig.greedy`). Per episode we report success (goal reached without a fall), time to
+goal, path length, minimum clearance (root to the nearest obstacle surface), collisions (contact
+events with obstacle bodies), falls, and a top-down plot with the planned paths of every
+replanning.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from dishctl.latent.base import InternalModel
+from dishctl.planning.config import NavigateConfig, PlannerConfig
+from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
+from dishctl.planning.maps import BoxObstacle, CylinderObstacle, MapSpec, WallObstacle
+from dishctl.planning.rewards import navigation_reward
+
+
+def planner_config(cfg: NavigateConfig) -> PlannerConfig:
+    """The planner of `cfg.planner_kind`: Algorithm 1 as configured, or its one-step greedy form."""
+    return cfg.planner.greedy() if cfg.planner_kind == "greedy" else cfg.planner
+
+
+def run_navigation_episode(
+    model: InternalModel,
+    plant: Plant,
+    spec: MapSpec,
+    cfg: NavigateConfig,
+    generator: torch.Generator,
+    on_step: Callable[[float, Plant], None] | None = None,
+) -> EpisodeResult:
+    """One episode from the plant's current state (already placed at the map's start)."""
+    ccfg = cfg.controller
+    if model.control == "a" and not ccfg.apply_sequence:
+        ccfg = ccfg.model_copy(update={"apply_sequence": True})
+    reward = navigation_reward(spec, cfg.crash_penalty, cfg.reach_bonus, cfg.bounds_are_walls)
+    ctl = HierarchicalController(model, planner_config(cfg), ccfg, generator)
+    return ctl.run(plant, reward, spec.time_limit, goal=spec.goal_xy, goal_radius=spec.goal.radius, on_step=on_step)
+
+
+def navigation_metrics(res: EpisodeResult, spec: MapSpec) -> dict:
+    """Success, time to goal, path length, min clearance, collisions and falls of an episode."""
+    geo = spec.obstacle_set()
+    p = torch.as_tensor(res.poses[:, :2], dtype=torch.float32)
+    clearance = geo.distance(p).numpy() if geo.n else np.full(len(p), np.inf)
+    final = float(np.linalg.norm(res.poses[-1, :2] - spec.goal_xy))
+    return {
+        "success": bool(res.reached and not res.fell),
+        "reached": bool(res.reached),
+        "time_to_goal": res.time_to_goal,
+        "duration": res.duration,
+        "path_length": res.path_length(),
+        "min_clearance": float(clearance.min()),
+        "body_radius": spec.body_radius,
+        "collisions": int(res.collisions),
+        "contact_seconds": float(res.contacts.sum() * (res.t[1] - res.t[0])) if len(res.t) > 1 else 0.0,
+        "fell": bool(res.fell),
+        "fall_time": res.fall_time,
+        "final_distance": final,
+        "n_plans": len(res.plans),
+        "plan_ms_mean": 1e3 * res.plan_seconds / max(1, len(res.plans)),
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Success rate and means over episodes (time to goal over the successful ones)."""
+    ok = [r for r in rows if r["success"]]
+    return {
+        "episodes": len(rows),
+        "successes": len(ok),
+        "success_rate": len(ok) / max(1, len(rows)),
+        "time_to_goal_mean": float(np.mean([r["time_to_goal"] for r in ok])) if ok else None,
+        "path_length_mean": float(np.mean([r["path_length"] for r in rows])) if rows else None,
+        "min_clearance": float(np.min([r["min_clearance"] for r in rows])) if rows else None,
+        "collisions": int(sum(r["collisions"] for r in rows)),
+        "falls": int(sum(r["fell"] for r in rows)),
+    }
+
+
+def draw_map(ax, spec: MapSpec) -> None:
+    """Obstacles (with their inflation by body_radius dashed), bounds, start and goal."""
+    import math
+
+    from matplotlib import patches
+    from matplotlib.transforms import Affine2D
+
+    b = spec.bounds
+    ax.add_patch(patches.Rectangle((b.x_min, b.y_min), b.x_max - b.x_min, b.y_max - b.y_min, fill=False, ec="0.5", lw=1))
+    for ob in spec.obstacles:
+        if isinstance(ob, CylinderObstacle):
+            ax.add_patch(patches.Circle(ob.center, ob.radius, color="0.35"))
+            ax.add_patch(patches.Circle(ob.center, ob.radius + spec.body_radius, fill=False, ec="0.6", ls="--", lw=0.7))
+        elif isinstance(ob, BoxObstacle):
+            lx, ly = ob.size
+            r = patches.Rectangle((-lx / 2, -ly / 2), lx, ly, color="0.35")
+            r.set_transform(Affine2D().rotate_deg(ob.yaw_deg).translate(*ob.center) + ax.transData)
+            ax.add_patch(r)
+        elif isinstance(ob, WallObstacle):
+            xs, ys = zip(*ob.points)
+            ax.plot(xs, ys, color="0.35", lw=max(2.0, 40 * ob.thickness), solid_capstyle="butt")
+    ax.add_patch(patches.Circle((spec.goal.x, spec.goal.y), spec.goal.radius, color="tab:green", alpha=0.5))
+    s = spec.start
+    ax.plot(s.x, s.y, "ko", ms=5)
+    yaw = math.radians(s.yaw_deg)
+    ax.arrow(s.x, s.y, 0.5 * math.cos(yaw), 0.5 * math.sin(yaw), head_width=0.15, color="k")
+
+
+def plot_navigation(results: list[EpisodeResult], spec: MapSpec, path: str | Path, title: str = "", labels: list[str] | None = None) -> Path:
+    """Top-down view: obstacles, goal, executed paths, and the planned mean path of every
+    replanning (thin orange)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7 * (spec.bounds.y_max - spec.bounds.y_min) / (spec.bounds.x_max - spec.bounds.x_min) + 0.6))
+    draw_map(ax, spec)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, r in enumerate(results):
+        for j, pr in enumerate(r.plans):
+            ax.plot(pr.path[:, 0], pr.path[:, 1], color="tab:orange", lw=0.5, alpha=0.45, label="planned" if (i == 0 and j == 0) else None)
+        lab = labels[i] if labels else f"episode {i}"
+        status = "reached" if r.reached else ("fell" if r.fell else "not reached")
+        ax.plot(r.poses[:, 0], r.poses[:, 1], color=colors[i % len(colors)], lw=2, label=f"{lab}: {status}")
+        if r.fell:
+            ax.plot(*r.poses[-1, :2], "rx", ms=10, mew=2)
+    b = spec.bounds
+    ax.set_xlim(b.x_min - 0.3, b.x_max + 0.3)
+    ax.set_ylim(b.y_min - 0.3, b.y_max + 0.3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.grid(alpha=0.25)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or spec.name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def write_report(rows: list[dict], results: list[EpisodeResult], spec: MapSpec, out_dir: str | Path, title: str = "") -> dict[str, Path]:
+    """metrics.json (episodes and summary), episodes.csv and the top-down plot navigate.png."""
+    import csv
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps({"map": spec.name, "summary": summarise(rows), "episodes": rows}, indent=2))
+    with (out / "episodes.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["success"])
+        w.writeheader()
+        w.writerows(rows)
+    png = plot_navigation(results, spec, out / "navigate.png", title)
+    return {"metrics.json": out / "metrics.json", "episodes.csv": out / "episodes.csv", "navigate.png": png}
+
+
+def humanoid_navigation(
+    model: InternalModel,
+    env,
+    policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+    spec: MapSpec,
+    cfg: NavigateConfig,
+    video: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> tuple[list[dict], list[EpisodeResult], list[np.ndarray]]:
+    """cfg.episodes navigation episodes of the physics humanoid on `spec` (obstacles built into
+    `env`'s scene once). Episode e starts at the map's start pose on the straight clip with a start
+    phase from seed cfg.seed + e. Returns (metrics rows, results, video frames of episode 0)."""
+    from dishctl.planning.scene import HumanoidPlant, attach_map, render_topdown, reset_at
+
+    if not env.obstacle_bodies:
+        attach_map(env, spec)
+    frames: list[np.ndarray] = []
+    every = max(1, int(round(1.0 / (env.dt * cfg.video_fps))))
+    rows, results = [], []
+    for e in range(cfg.episodes):
+        seed = cfg.seed + e
+        phase = float(np.random.default_rng(seed).random())
+        obs, info = reset_at(env, spec.start.pose, seed, task=1, phase=phase)
+        plant = HumanoidPlant(env, policy if model.control == "h" else None, obs, info, control=model.control)
+        on_step = None
+        if video and e == 0:
+            frames.append(render_topdown(env))
+            counter = {"n": 0}
+
+            def on_step(t, _plant, counter=counter):
+                counter["n"] += 1
+                if counter["n"] % every == 0:
+                    frames.append(render_topdown(env))
+
+        res = run_navigation_episode(model, plant, spec, cfg, torch.Generator().manual_seed(seed), on_step=on_step)
+        rows.append({"episode": e, "seed": seed, **navigation_metrics(res, spec)})
+        results.append(res)
+        if progress is not None:
+            progress(e + 1, cfg.episodes, f"navigate {spec.name}")
+    return rows, results, frames

@@ -1,0 +1,219 @@
+"""Particle-filter planning in the internal model's state space (Algorithm 1, Sec. 3.3).
+
+For every particle i = 1..N (all at once, batched):
+    z_1^(i) ~ q(. | x_hist)                                   (model.initial_state)
+    for k = 1..K_plan:
+        w_k^(i) ~ N(0, noise_scale^2 I)                      (exploration noise of the command)
+        u_k^(i) = u_nom_k + w_k^(i)
+        z_{k+1}^(i) = model.step(z_k^(i), u_k^(i))           (Alg. 1 line 5; f + sigma (h + w))
+        (v_fwd, v_left, yaw_rate) = model.root_motion(z)     (only what the path reward needs)
+        yaw += yaw_rate dt;  p += R(yaw) (v_fwd, v_left) dt   (horizontal root path)
+        log W^(i) += r_k(p^(i)) / lambda                     (Alg. 1 line 7, in log space)
+        normalise; resample the whole histories when ESS < threshold N       (lines 9-10)
+    u*_k = sum_i W^(i) u_k^(i)                               (line 12: h_1* = h_nom + E_W[w_1])
+
+Iterating the pass around the previous u* is adaptive path-integral control; `resample=False`
+keeps the weights only (the cross-entropy flavour). Everything is (N, ...) tensors: there is no
+Python loop over particles, only over the K_plan steps.
+
+Weights are kept as log-weights and normalised with logsumexp, so rewards of -1e5 (crash) for all
+particles do not produce NaNs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from dishctl.latent.base import InternalModel
+from dishctl.planning.config import PlannerConfig
+from dishctl.planning.rewards import TaskReward
+
+
+@dataclass
+class Plan:
+    """Result of one planning call.
+
+    u: (K, n_u) weighted-mean control sequence u*_{1:K}; u[0] is the command to apply.
+    path: (K+1, 3) weighted-mean planned root pose (X, Y, yaw), row 0 = the current pose.
+    samples: (S, K+1, 2) a few particle paths (for plots).
+    expected_return: weighted mean of sum_k r_k over the final particles.
+    ess_min: smallest effective sample size seen (fraction of N).
+    n_resample: how many resampling steps happened.
+    """
+
+    u: np.ndarray
+    path: np.ndarray
+    samples: np.ndarray
+    expected_return: float
+    ess_min: float
+    n_resample: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def u_first(self) -> np.ndarray:
+        return self.u[0]
+
+
+def systematic_resample(logw: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Indices (N,) drawn by systematic resampling from log-weights (N,) (normalised here)."""
+    n = logw.shape[0]
+    w = torch.exp(logw - torch.logsumexp(logw, 0))
+    cdf = torch.cumsum(w, 0)
+    cdf[-1] = 1.0  # guard against round-off leaving the last bin short
+    u0 = torch.rand((), generator=generator, device=logw.device)
+    pos = (u0 + torch.arange(n, device=logw.device, dtype=w.dtype)) / n
+    return torch.searchsorted(cdf, pos).clamp(max=n - 1)
+
+
+def shift_controls(u: np.ndarray, steps: float) -> np.ndarray:
+    """Shift a (K, n_u) control sequence `steps` model steps into the past (fractional steps are
+    interpolated linearly), holding the last value: the warm start of the next plan."""
+    K = u.shape[0]
+    t = np.arange(K) + steps
+    idx = np.arange(K)
+    return np.stack([np.interp(t, idx, u[:, j]) for j in range(u.shape[1])], axis=1)
+
+
+class ParticlePlanner:
+    """Algorithm 1 for any `InternalModel` (searches h for dish/shs, a for sas/zaz)."""
+
+    def __init__(self, model: InternalModel, config: PlannerConfig | None = None, generator: torch.Generator | None = None):
+        self.model = model
+        self.cfg = config or PlannerConfig()
+        self.device = torch.device(self.cfg.device)
+        self.generator = generator
+        self.dt = float(model.dt)
+        self.n_u = int(model.n_u)
+        # Exploration scale and centre per control dimension (see plan()).
+        a_mean, a_std = getattr(model, "a_mean", None), getattr(model, "a_std", None)
+        if model.control == "a" and isinstance(a_std, torch.Tensor) and a_std.numel() == self.n_u:
+            self._u_scale = self.cfg.noise_scale * a_std.detach().float().to(self.device)
+            self._u_center = a_mean.detach().float().to(self.device)
+        else:
+            self._u_scale = torch.full((self.n_u,), self.cfg.noise_scale, device=self.device)
+            self._u_center = torch.zeros(self.n_u, device=self.device)
+
+    @torch.inference_mode()
+    def plan(
+        self,
+        x_hist: torch.Tensor | np.ndarray,
+        pose: np.ndarray,
+        reward: TaskReward,
+        nominal: np.ndarray | None = None,
+        hold_steps: int | None = None,
+        h_hist: np.ndarray | None = None,
+    ) -> Plan:
+        """Plan from raw features x_hist (T, n_x) (oldest first) and the current planar pose
+        (3,) = (X, Y, yaw); `reward` is already anchored at the current time. `nominal` (K, n_u)
+        centres the exploration (default zero). `hold_steps` overrides the config's: each sampled
+        exploration noise is held for that many model steps, so a plan whose first command is
+        held for a whole replanning period by the controller also holds it in the prediction.
+        `h_hist` (T, n_u): the controls applied during x_hist, for models whose inference uses them.
+
+        Action-searching models (control 'a') are explored around their action mean a_mean with
+        noise noise_scale * a_std per dimension (raw PD targets differ in scale per joint)."""
+        cfg, K, N = self.cfg, self.cfg.horizon, self.cfg.n_particles
+        if nominal is None:
+            u_nom = self._u_center.expand(K, self.n_u).clone()
+        else:
+            u_nom = torch.as_tensor(np.asarray(nominal, dtype=np.float32), device=self.device)
+        if u_nom.shape != (K, self.n_u):
+            raise ValueError(f"nominal controls must be ({K}, {self.n_u}), got {tuple(u_nom.shape)}")
+        x_hist = torch.as_tensor(np.asarray(x_hist, dtype=np.float32) if not isinstance(x_hist, torch.Tensor) else x_hist, device=self.device)
+        hold = hold_steps or cfg.hold_steps or 1
+        out = None
+        for _ in range(cfg.iterations):
+            z0 = self._initial_particles(x_hist, h_hist)
+            out = self._one_pass(z0, pose, reward, u_nom, hold)
+            u_nom = torch.as_tensor(out.u, device=self.device)
+        return out
+
+    def _initial_particles(self, x_hist, h_hist) -> torch.Tensor:
+        """z_1^(i) ~ q(. | x_hist) (Alg. 1 line 1): (N, n_state)."""
+        N, g = self.cfg.n_particles, self.generator
+        n = min(self.cfg.n_infer or N, N)
+        kw = {} if h_hist is None else {"h_hist": torch.as_tensor(np.asarray(h_hist, dtype=np.float32))}
+        z = self.model.initial_state(x_hist, n, g, **kw).to(self.device)  # (n, n_state)
+        if n < N:
+            z = z[torch.randint(n, (N,), generator=g, device=self.device)]
+        return z
+
+    def _one_pass(self, z, pose, reward, u_nom, hold: int) -> Plan:
+        cfg, K, N, dt, dev, g = self.cfg, self.cfg.horizon, self.cfg.n_particles, self.dt, self.device, self.generator
+        model = self.model
+
+        # Histories, allocated once: the resampling reorders whole rows.
+        U = torch.empty(N, K, self.n_u, device=dev)  # (N, K, n_u) controls applied
+        P = torch.empty(N, K + 1, 3, device=dev)  # (N, K+1, 3) planar pose (X, Y, yaw)
+        P[:, 0] = torch.as_tensor(np.asarray(pose, dtype=np.float32), device=dev)
+        xy = P[:, 0, :2].clone()  # (N, 2)
+        yaw = P[:, 0, 2].clone()  # (N,)
+        logw = torch.full((N,), -math.log(N), device=dev)
+        ret = torch.zeros(N, device=dev)  # sum_k r_k per particle history
+        ess_min, n_res = 1.0, 0
+        clamp = cfg.u_bound is not None and model.control == "h"
+        lo, hi = (-cfg.u_bound, cfg.u_bound) if clamp else (None, None)
+
+        # cos(yaw + off) = (cos, sin, -sin, cos): the heading rotation in one kernel
+        rot_off = torch.tensor([0.0, -0.5 * math.pi, 0.5 * math.pi, 0.0], device=dev)
+        inv_T = 1.0 / cfg.temperature
+        for k in range(K):
+            if k % hold == 0:
+                w = torch.randn(N, self.n_u, generator=g, device=dev).mul_(self._u_scale)  # (N, n_u)
+            u = torch.add(w, u_nom[k])
+            if clamp:
+                u.clamp_(lo, hi)
+            dw = torch.randn(N, model.n_noise, generator=g, device=dev) if (cfg.model_noise and model.n_noise) else None
+            z = model.step(z, u, dw)
+            m = model.root_motion(z)  # (N, 3): v_fwd, v_left, yaw_rate
+            yaw = torch.add(yaw, m[:, 2], alpha=dt)
+            rot = torch.cos(yaw[:, None] + rot_off)  # (N, 4) = (c, s, -s, c)
+            d = rot[:, :2] * m[:, 0:1]
+            d.addcmul_(rot[:, 2:], m[:, 1:2])  # R(yaw) (v_fwd, v_left)
+            xy = torch.add(xy, d, alpha=dt)
+            U[:, k] = u
+            P[:, k + 1, :2] = xy
+            P[:, k + 1, 2] = yaw
+            r = reward(k + 1, xy, yaw)  # (N,)
+            ret.add_(r)
+            logw = torch.add(logw, r, alpha=inv_T)
+            # ESS = (sum w)^2 / sum w^2 from exponentials shifted by the max; the log-weights are
+            # only kept max-shifted (normalised at the end): torch.logsumexp on a vector costs
+            # several times these few kernels
+            logw = logw - logw.max()
+            e = torch.exp(logw)
+            s1 = e.sum()
+            ess = float(s1 * s1 / torch.dot(e, e)) / N  # fraction of N
+            ess_min = min(ess_min, ess)
+            if cfg.resample and k < K - 1 and ess < cfg.ess_threshold:
+                idx = systematic_resample(logw, g)
+                # the held noise travels with its particle, so resampled blocks stay constant
+                z, xy, yaw, ret, w = z[idx], xy[idx], yaw[idx], ret[idx], w[idx]
+                U[:, : k + 1] = U[idx, : k + 1]
+                P[:, : k + 2] = P[idx, : k + 2]
+                logw = torch.full((N,), -math.log(N), device=dev)
+                n_res += 1
+
+        W = torch.softmax(logw, 0)  # (N,) normalised
+        u_star = torch.einsum("n,nkj->kj", W, U)  # (K, n_u)
+        path = torch.einsum("n,nkj->kj", W, P)  # (K+1, 3)
+        # Mean heading by circular mean, not the linear mean of unwrapped yaws of diverging particles.
+        path[:, 2] = torch.atan2(torch.einsum("n,nk->k", W, torch.sin(P[:, :, 2])), torch.einsum("n,nk->k", W, torch.cos(P[:, :, 2])))
+        S = min(cfg.n_paths_kept, N)
+        if S:
+            pick = torch.multinomial(W, S, replacement=True, generator=g)
+            samples = P[pick, :, :2].cpu().numpy()
+        else:
+            samples = np.zeros((0, K + 1, 2), dtype=np.float32)
+        return Plan(
+            u=u_star.cpu().numpy(),
+            path=path.cpu().numpy(),
+            samples=samples,
+            expected_return=float((W * ret).sum()),
+            ess_min=ess_min,
+            n_resample=n_res,
+        )

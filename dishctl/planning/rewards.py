@@ -1,0 +1,159 @@
+"""Planning rewards r_k as small composable objects, batched over particles (App. "Task
+Configurations").
+
+A reward is evaluated at plan step k = 1..K_plan on the particles' horizontal root positions
+p (N, 2) and headings yaw (N,), and returns (N,). Rewards add with `+`. Rewards that depend on
+the time of day (a reference path) are re-anchored at every replanning with `at(t0)`.
+
+- `TrackingReward`: r_k = -|p_ref(t0 + k dt) - p_k|^2 (trajectory following).
+- `GoalDistanceReward`: r_k = -|p_goal - p_k|^2.
+- `CollisionPenalty`: r_k = -1e5 * is_crashed(p_k), obstacles inflated by a body radius.
+- `GoalReachedBonus`: r_k = +1e4 * is_reached(p_k).
+- `navigation_reward(map)`: the sum of the last three (the paper's navigation reward).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from dishctl.planning.geometry import Bounds2D, ObstacleSet
+
+
+class TaskReward:
+    """Base class. Subclasses implement `__call__(k, p, yaw) -> (N,)`."""
+
+    def __call__(self, k: int, p: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def at(self, t0: float) -> "TaskReward":
+        """The reward of a plan whose step 0 is at time t0 [s] (time-invariant rewards: self)."""
+        return self
+
+    def __add__(self, other: "TaskReward") -> "TaskReward":
+        return SumReward([self, other])
+
+
+class SumReward(TaskReward):
+    """r_k = sum of the parts' r_k."""
+
+    def __init__(self, parts: list[TaskReward]):
+        self.parts: list[TaskReward] = []
+        for q in parts:
+            self.parts.extend(q.parts if isinstance(q, SumReward) else [q])
+
+    def __call__(self, k, p, yaw):
+        out = self.parts[0](k, p, yaw)
+        for q in self.parts[1:]:
+            out = out + q(k, p, yaw)
+        return out
+
+    def at(self, t0):
+        return SumReward([q.at(t0) for q in self.parts])
+
+
+class TrackingReward(TaskReward):
+    """r_k = -weight * |p_ref(t0 + k dt) - p_k|^2 (App. Eq. trajectory following).
+
+    ref: (T, 2) reference root path sampled every `ref_dt` seconds from t = 0; beyond its end the
+    last point is held. Times between samples are interpolated linearly.
+    """
+
+    def __init__(self, ref: np.ndarray | torch.Tensor, ref_dt: float, model_dt: float = 0.1, t0: float = 0.0, weight: float = 1.0):
+        ref = ref.detach().cpu().numpy() if isinstance(ref, torch.Tensor) else np.asarray(ref)
+        self.ref = np.asarray(ref, dtype=np.float64)
+        if self.ref.ndim != 2 or self.ref.shape[1] != 2 or self.ref.shape[0] < 1:
+            raise ValueError(f"TrackingReward: ref must be (T, 2), got {tuple(self.ref.shape)}")
+        self.ref_dt, self.model_dt, self.t0, self.weight = float(ref_dt), float(model_dt), float(t0), float(weight)
+        # The targets of steps k = 0, 1, ... of a plan anchored at t0, tabulated once (one index per
+        # step in the planner's loop); past the table's end the last point holds.
+        t_end = (self.ref.shape[0] - 1) * self.ref_dt
+        n = max(1, int(math.ceil(max(t_end - self.t0, 0.0) / self.model_dt)) + 2)
+        self._table = torch.as_tensor(self.points(self.t0 + np.arange(n) * self.model_dt), dtype=torch.float32)
+
+    def points(self, t: np.ndarray) -> np.ndarray:
+        """(M, 2) reference positions at times t (M,) [s], linearly interpolated, ends held."""
+        tr = np.arange(self.ref.shape[0]) * self.ref_dt
+        t = np.asarray(t, dtype=np.float64)
+        return np.stack([np.interp(t, tr, self.ref[:, 0]), np.interp(t, tr, self.ref[:, 1])], axis=-1)
+
+    def point(self, t: float) -> torch.Tensor:
+        """(2,) reference position at time t [s]."""
+        return torch.as_tensor(self.points(np.array([t]))[0], dtype=torch.float32)
+
+    def __call__(self, k, p, yaw):
+        if self._table.device != p.device:
+            self._table = self._table.to(p.device)
+        q = self._table[min(int(k), self._table.shape[0] - 1)]
+        return -self.weight * ((p - q) ** 2).sum(-1)
+
+    def at(self, t0):
+        return TrackingReward(self.ref, self.ref_dt, self.model_dt, t0, self.weight)
+
+
+class GoalDistanceReward(TaskReward):
+    """r_k = -weight * |p_goal - p_k|^2."""
+
+    def __init__(self, goal, weight: float = 1.0):
+        self.goal = torch.as_tensor(np.asarray(goal, dtype=np.float32))
+        self.weight = float(weight)
+
+    def __call__(self, k, p, yaw):
+        if self.goal.device != p.device:
+            self.goal = self.goal.to(p.device)
+        return -self.weight * ((p - self.goal) ** 2).sum(-1)
+
+
+class CollisionPenalty(TaskReward):
+    """r_k = -penalty * is_crashed(p_k): inside an obstacle inflated by `body_radius`, or (with
+    `bounds`) closer than `body_radius` to the arena edge."""
+
+    def __init__(self, obstacles: ObstacleSet, body_radius: float, penalty: float = 1e5, bounds: Bounds2D | None = None):
+        self.obstacles, self.body_radius, self.penalty, self.bounds = obstacles, float(body_radius), float(penalty), bounds
+        if bounds is not None:
+            self._lo = torch.tensor([bounds.x_min, bounds.y_min]) + self.body_radius
+            self._hi = torch.tensor([bounds.x_max, bounds.y_max]) - self.body_radius
+
+    def crashed(self, p: torch.Tensor) -> torch.Tensor:
+        """(N, 2) -> (N,) bool."""
+        if self.obstacles.n:
+            if self.obstacles.circles.device != p.device:
+                self.obstacles = self.obstacles.to(p.device)
+            hit = self.obstacles.distance(p) < self.body_radius
+        else:
+            hit = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
+        if self.bounds is not None:
+            if self._lo.device != p.device:
+                self._lo, self._hi = self._lo.to(p.device), self._hi.to(p.device)
+            hit = hit | ((p < self._lo) | (p > self._hi)).any(dim=1)
+        return hit
+
+    def __call__(self, k, p, yaw):
+        return -self.penalty * self.crashed(p).to(p.dtype)
+
+
+class GoalReachedBonus(TaskReward):
+    """r_k = +bonus * (|p_goal - p_k| < radius)."""
+
+    def __init__(self, goal, radius: float, bonus: float = 1e4):
+        self.goal = torch.as_tensor(np.asarray(goal, dtype=np.float32))
+        self.radius, self.bonus = float(radius), float(bonus)
+
+    def __call__(self, k, p, yaw):
+        if self.goal.device != p.device:
+            self.goal = self.goal.to(p.device)
+        d2 = ((p - self.goal) ** 2).sum(-1)
+        return self.bonus * (d2 < self.radius**2).to(p.dtype)
+
+
+def navigation_reward(spec, crash_penalty: float = 1e5, reach_bonus: float = 1e4, bounds_are_walls: bool = True) -> TaskReward:
+    """r_k = -|p_goal - p_k|^2 - 1e5 is_crashed + 1e4 is_reached (App. Eq. navigation) for a
+    `dishctl.planning.maps.MapSpec`."""
+    goal = spec.goal_xy
+    return (
+        GoalDistanceReward(goal)
+        + CollisionPenalty(spec.obstacle_set(), spec.body_radius, crash_penalty, spec.bounds2d() if bounds_are_walls else None)
+        + GoalReachedBonus(goal, spec.goal.radius, reach_bonus)
+    )

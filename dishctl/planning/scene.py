@@ -1,0 +1,154 @@
+"""Maps built into the pybullet scene, and the humanoid as a plant for the hierarchical controller.
+
+World is y-up (pybullet DeepMimic port): planar (X, Y) is world (x, -z), height is +y, and a yaw
+about +y is counter-clockwise seen from above, so a planar rotation by yaw is a rotation about +y
+by yaw. Obstacles are static bodies (mass 0) in the env's client; `attach_map` registers them
+with the env so contact is reported as info['collision'] and the humanoid physically collides.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import pybullet as pb
+
+from dishctl.planning.maps import BoxObstacle, CylinderObstacle, MapSpec, WallObstacle
+
+Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+_GREY = [0.55, 0.55, 0.6, 1.0]
+_GOAL = [0.1, 0.8, 0.2, 0.6]
+
+
+def _yaw_quat(yaw: float) -> list[float]:
+    """Rotation about world +y by yaw (xyzw)."""
+    return [0.0, math.sin(0.5 * yaw), 0.0, math.cos(0.5 * yaw)]
+
+
+def _world(X: float, Y: float, height: float) -> list[float]:
+    return [float(X), float(height), -float(Y)]
+
+
+def _box(client: int, X: float, Y: float, yaw: float, lx: float, ly: float, height: float, rgba=_GREY) -> int:
+    """A static box of full extents lx (along its planar X), ly (planar Y), `height` (up)."""
+    half = [0.5 * lx, 0.5 * height, 0.5 * ly]
+    col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
+    vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=client)
+    return pb.createMultiBody(0.0, col, vis, _world(X, Y, 0.5 * height), _yaw_quat(yaw), physicsClientId=client)
+
+
+def _cylinder(client: int, X: float, Y: float, r: float, height: float, rgba=_GREY, collide: bool = True) -> int:
+    # pybullet cylinders run along their local z: turn local z onto world +y
+    q = pb.getQuaternionFromEuler([-0.5 * math.pi, 0.0, 0.0])
+    col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r, height=height, physicsClientId=client) if collide else -1
+    vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=r, length=height, rgbaColor=rgba, physicsClientId=client)
+    return pb.createMultiBody(0.0, col, vis, _world(X, Y, 0.5 * height), q, physicsClientId=client)
+
+
+def build_obstacles(client: int, spec: MapSpec) -> list[int]:
+    """Create every obstacle of `spec` as static pybullet bodies; returns their body ids (a wall
+    polyline gives one box per segment)."""
+    ids: list[int] = []
+    for ob in spec.obstacles:
+        if isinstance(ob, BoxObstacle):
+            ids.append(_box(client, *ob.center, math.radians(ob.yaw_deg), ob.size[0], ob.size[1], ob.height))
+        elif isinstance(ob, CylinderObstacle):
+            ids.append(_cylinder(client, *ob.center, ob.radius, ob.height))
+        elif isinstance(ob, WallObstacle):
+            for (x0, y0), (x1, y1) in zip(ob.points[:-1], ob.points[1:]):
+                length = math.hypot(x1 - x0, y1 - y0)
+                # extend by the thickness so consecutive segments close their corners
+                ids.append(_box(client, 0.5 * (x0 + x1), 0.5 * (y0 + y1), math.atan2(y1 - y0, x1 - x0), length + ob.thickness, ob.thickness, ob.height))
+    return ids
+
+
+def build_goal_marker(client: int, spec: MapSpec) -> int:
+    """A visual-only disc at the goal (no collision shape)."""
+    return _cylinder(client, spec.goal.x, spec.goal.y, spec.goal.radius, 0.02, _GOAL, collide=False)
+
+
+def attach_map(env, spec: MapSpec, goal_marker: bool = True) -> list[int]:
+    """Build the map's obstacles in `env.client` and register them with the env's collision
+    reporting (`env.add_obstacle_bodies`). Returns the obstacle body ids."""
+    ids = build_obstacles(env.client, spec)
+    env.add_obstacle_bodies(ids)
+    if goal_marker:
+        build_goal_marker(env.client, spec)
+    return ids
+
+
+class HumanoidPlant:
+    """The physics humanoid under pi(a | s, h) as a controller plant (see controller.py).
+
+    `control='h'`: step(u) sets the command h = u and runs a = policy(s, h), one env step.
+    `control='a'`: step(u) applies the 36-D action u directly (the sas'/zaz' baselines).
+    The env must already be reset; the plant reads pose and features from the env's info.
+    """
+
+    def __init__(self, env, policy: Policy | None, obs: np.ndarray, info: dict, control: str = "h"):
+        if control == "h" and policy is None:
+            raise ValueError("a command-following plant needs a low-level policy")
+        self.env, self.policy, self.control = env, policy, control
+        self.control_dt = float(env.dt)
+        self.obs, self.info = obs, info
+
+    def pose(self) -> np.ndarray:
+        return np.asarray(self.info["planar_pose"], dtype=np.float64).copy()
+
+    def features(self) -> np.ndarray:
+        return np.asarray(self.info["features"], dtype=np.float32).copy()
+
+    def step(self, u) -> dict:
+        u = np.asarray(u, dtype=np.float32).reshape(-1)
+        if self.control == "h":
+            self.env.set_command(u)
+            a = self.policy(self.obs, u)
+        else:
+            a = u
+        self.obs, _, terminated, truncated, self.info = self.env.step(a)
+        return {"fell": bool(self.info.get("fell")), "collision": bool(self.info.get("collision")), "terminated": bool(terminated)}
+
+
+def reset_at(env, pose, seed: int, task: int = 1, h=None, phase: float | None = None):
+    """Reset the env with the root at planar `pose` (X, Y, yaw) on task `task`'s clip (its
+    reference moved there too). Returns (obs, info)."""
+    opts = {"task": int(task), "planar_pose": tuple(float(v) for v in pose), "phase": phase}
+    if h is not None:
+        opts["h"] = np.asarray(h, dtype=np.float64).reshape(-1)
+    return env.reset(seed=int(seed), options=opts)
+
+
+def reference_path(env, duration: float, dt: float = 0.1) -> np.ndarray:
+    """The current task reference's horizontal root path (M, 2) from the env's present time,
+    sampled every dt for `duration` seconds, as the env placed it at the last reset (the
+    trajectory-following target; the reset's planar_pose moves the reference rigidly)."""
+    ref = env.reference
+    t0 = float(env.clip_time)
+    # NOTE: the env keeps the placement of its reference privately; None = the clip unmoved.
+    placement = getattr(env, "_placement", None)
+    n = int(round(duration / dt)) + 1
+    return np.array([ref.planar_pose(t0 + k * dt, placement)[:2] for k in range(n)])
+
+
+def env_pose(env) -> np.ndarray:
+    """Planar pose (X, Y, yaw) of the root link now."""
+    from dishctl.sim import layout
+    from dishctl.sim.features import planar_pose
+
+    ls = pb.getLinkState(env.humanoid, layout.ROOT_LINK, computeForwardKinematics=1, physicsClientId=env.client)
+    _, orn = pb.getBasePositionAndOrientation(env.humanoid, physicsClientId=env.client)
+    return planar_pose(np.asarray(ls[0]), np.asarray(orn))
+
+
+def render_topdown(env, width: int = 640, height: int = 480, distance: float = 7.0, pitch: float = -65.0) -> np.ndarray:
+    """An RGB frame (H, W, 3) from a camera above and behind the humanoid (headless tiny renderer)."""
+    pos, _ = pb.getBasePositionAndOrientation(env.humanoid, physicsClientId=env.client)
+    view = pb.computeViewMatrixFromYawPitchRoll(
+        cameraTargetPosition=[pos[0], 0.5, pos[2]], distance=distance, yaw=0.0, pitch=pitch, roll=0.0, upAxisIndex=1,
+        physicsClientId=env.client,
+    )  # fmt: skip
+    proj = pb.computeProjectionMatrixFOV(fov=60, aspect=width / height, nearVal=0.1, farVal=60, physicsClientId=env.client)
+    img = pb.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=env.client)
+    return np.asarray(img[2], dtype=np.uint8).reshape(height, width, 4)[:, :, :3]

@@ -1,0 +1,284 @@
+"""The imitate training loop: sample -> PPO update -> log -> checkpoint, resumable bit-for-bit.
+
+`train(config, out_dir, init=None, resume=False, progress=None, env_config=None) -> TrainResult`
+
+out_dir receives
+  latest.pt                 the newest checkpoint (see dishctl.rl.checkpoint), every
+                            `checkpoint_every` iterations and at the end
+  ckpt_<iteration>.pt       the last `keep_checkpoints` numbered checkpoints
+  train_log.csv             one row per iteration (columns: LOG_COLUMNS)
+A kill loses at most one checkpoint interval; `resume=True` loads latest.pt, truncates the log to
+its iteration and continues; with the same config the curve is identical to an uninterrupted run
+(workers are reseeded from the run seed at every checkpoint boundary, see dishctl.rl.sampler).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from dishctl.errors import ArtifactError, ConfigError, NotBuiltError
+from dishctl.rl import checkpoint as ckpt
+from dishctl.rl.config import ImitateConfig
+from dishctl.rl.envs import EnvFacts, EnvSpec, env_facts
+from dishctl.rl.ppo import PPOLearner, build_batch
+from dishctl.rl.sampler import Segment, make_sampler
+
+LOG_NAME = "train_log.csv"
+DEEPMIMIC_PREFIX = "deepmimic:"
+
+# columns that depend on the machine's speed, not on the learning (left out of curve comparisons)
+TIMING_COLUMNS = ("wall_s", "samples_per_s", "iter_s", "sample_s", "update_s", "env_step_s", "restarts")
+
+
+def log_columns(n_tasks: int) -> list[str]:
+    per_task = []
+    for t in range(n_tasks):
+        per_task += [f"return_t{t}", f"ep_len_s_t{t}", f"episodes_t{t}", f"fall_frac_t{t}", f"reward_per_step_t{t}",
+                     f"samples_t{t}"]
+    return ["iteration", "samples", *TIMING_COLUMNS, *per_task, "reward_per_step", "episodes",
+            "actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std", "value_mean",
+            "target_mean", "exp_noise", "exp_rate", "exp_frac", "actor_trained"]
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    iteration: int
+    samples: int
+    wall_s: float
+    checkpoint: Path
+    log: Path
+    last_row: dict[str, Any] = field(default_factory=dict)
+    restarts: int = 0
+
+
+def env_spec_of(config: ImitateConfig, env_config: Any = None) -> EnvSpec:
+    if config.env_kind == "toy":
+        return EnvSpec("toy", config.toy.model_dump())
+    if env_config is None:
+        from dishctl.sim.config import EnvConfig
+
+        env_config = EnvConfig()
+    cfg = env_config.model_dump() if hasattr(env_config, "model_dump") else dict(env_config)
+    return EnvSpec("humanoid", cfg)
+
+
+def _config_json(config: ImitateConfig) -> str:
+    return json.dumps(config.model_dump(), sort_keys=True)  # python json keeps inf (Infinity)
+
+
+def apply_init(learner: PPOLearner, init: str | Path, n_h: int) -> dict[str, Any]:
+    """Warm start: 'deepmimic:<name>' (DeepMimic policy, first layer extended by zero h-columns,
+    its critic copied to every task, normalisers carried over) or an imitate checkpoint / folder.
+    Returns a description for the log / manifest."""
+    text = str(init)
+    if text.startswith(DEEPMIMIC_PREFIX):
+        from dishctl.rl import deepmimic
+
+        t = deepmimic.warm_start_tensors(text, n_h=n_h)
+        actor = learner.actor
+        lin = [m for m in actor.trunk if isinstance(m, torch.nn.Linear)]
+        n_s = actor.n_s
+        if t["actor.0.weight"].shape != (actor.l0.weight.shape[0], n_s + n_h) or len(lin) != 2:
+            raise ConfigError(f"init {text}: DeepMimic actor 197-1024-512-36 does not fit network.actor_hidden "
+                              f"{learner.net_cfg.actor_hidden} / state size {n_s}")
+        with torch.no_grad():
+            actor.l0.weight.copy_(t["actor.0.weight"][:, :n_s])
+            actor.w_h.copy_(t["actor.0.weight"][:, n_s:])  # zeros: h starts without effect
+            actor.l0.bias.copy_(t["actor.0.bias"])
+            for i, m in enumerate(lin, start=1):
+                m.weight.copy_(t[f"actor.{i}.weight"])
+                m.bias.copy_(t[f"actor.{i}.bias"])
+            for net in learner.critics.nets:
+                cl = [m for m in net if isinstance(m, torch.nn.Linear)]
+                for i, m in enumerate(cl):
+                    w = t[f"critic.{i}.weight"]
+                    m.weight.copy_(w[:, :n_s] if i == 0 else w)
+                    m.bias.copy_(t[f"critic.{i}.bias"])
+        learner.s_norm.set_mean_std(t["s_mean"].double().numpy(), t["s_std"].double().numpy())
+        # the carried-over normaliser counts as full, so it stays what the walk policy was trained with
+        learner.s_norm.count.fill_(max(float(t["s_count"].reshape(-1)[0]), float(learner.cfg.normalizer_samples)))
+        env_a_mean, env_a_std = learner.a_norm.mean.numpy().copy(), learner.a_norm.std.numpy().copy()
+        learner.a_norm.set_mean_std(t["a_mean"].double().numpy(), t["a_std"].double().numpy())
+        learner.val_norm.set_mean_std(t["val_mean"].double().numpy(), t["val_std"].double().numpy())
+        learner._build_optimizers()
+        return {"init": text, "a_norm_max_diff_vs_env": float(max(np.abs(env_a_mean - learner.a_norm.mean.numpy()).max(),
+                                                                    np.abs(env_a_std - learner.a_norm.std.numpy()).max()))}
+    d = ckpt.load_checkpoint(init)
+    if int(d["n_tasks"]) != learner.n_tasks or int(d["n_h"]) != n_h:
+        raise ConfigError(f"init {text}: checkpoint has {d['n_tasks']} tasks / n_h={d['n_h']}, "
+                          f"this run {learner.n_tasks} / {n_h}")
+    learner.load_state_dict(d["learner"], optimizers=False)
+    learner._build_optimizers()
+    return {"init": text, "init_samples": int(d["samples"])}
+
+
+def _episode_stats(segments: list[Segment], n_tasks: int, dt: float, batch_task: np.ndarray,
+                   batch_r: np.ndarray) -> dict[str, float]:
+    row: dict[str, float] = {}
+    eps = [e for seg in segments for e in seg.episodes]
+    for t in range(n_tasks):
+        et = [e for e in eps if e["task"] == t]
+        m = batch_task == t
+        row[f"return_t{t}"] = float(np.mean([e["return"] for e in et])) if et else math.nan
+        row[f"ep_len_s_t{t}"] = float(np.mean([e["length"] for e in et]) * dt) if et else math.nan
+        row[f"episodes_t{t}"] = float(len(et))
+        row[f"fall_frac_t{t}"] = float(np.mean([e["fell"] for e in et])) if et else math.nan
+        row[f"reward_per_step_t{t}"] = float(batch_r[m].mean()) if m.any() else math.nan
+        row[f"samples_t{t}"] = float(m.sum())
+    row["episodes"] = float(len(eps))
+    row["reward_per_step"] = float(batch_r.mean())
+    return row
+
+
+def _read_log(path: Path, upto_iteration: int) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [r for r in csv.DictReader(f) if int(r["iteration"]) <= upto_iteration]
+
+
+def read_log(path: str | Path) -> list[dict[str, float]]:
+    """The training log as a list of rows of floats."""
+    with open(path, newline="") as f:
+        return [{k: float(v) if v not in ("", None) else math.nan for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = None, resume: bool = False,
+          progress: Callable[..., None] | None = None, env_config: Any = None,
+          stop_after_iterations: int | None = None) -> TrainResult:
+    """Multi-task PPO of pi(a|s,h) (paper Alg. 2 line 'train the policy', iteration l = config.iteration).
+
+    init: 'deepmimic:humanoid3d_walk' or an imitate checkpoint path (ignored when resuming from an
+    existing latest.pt). progress(done_samples, total_samples, description, **info) is called after
+    every iteration. stop_after_iterations: return (after checkpointing) once that many iterations
+    ran in this call, as an interruption would (tests)."""
+    if config.iteration >= 2:
+        raise NotBuiltError(
+            f"imitate --iter {config.iteration}: commands at iteration >= 2 come from the planner of iteration "
+            f"{config.iteration - 1}'s internal model following the task's reference root path; "
+            "the planner (dishctl.planning) is not built yet")
+    torch.set_num_threads(config.ppo.learner_threads)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / LOG_NAME
+    latest = out / ckpt.LATEST
+    spec = env_spec_of(config, env_config)
+    n_tasks = len(config.command_weights)
+    n_h = 1
+    cols = log_columns(n_tasks)
+
+    state = None
+    if resume and latest.is_file():
+        state = ckpt.load_checkpoint(latest)
+        if state["config"] != _config_json(config):
+            old = json.loads(state["config"])
+            new = json.loads(_config_json(config))
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            if diff != ["total_samples"]:
+                raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "
+                                  "(only total_samples may change when resuming)")
+        facts: EnvFacts = ckpt.facts_from_dict(state["facts"])
+    else:
+        facts = env_facts(spec)
+
+    learner = PPOLearner(facts, n_h, n_tasks, config.network, config.ppo, config.seed)
+    init_info: dict[str, Any] = {}
+    if state is not None:
+        learner.load_state_dict(state["learner"])
+        iteration, samples, wall_s = int(state["iteration"]), int(state["samples"]), float(state["wall_s"])
+        restarts = int(state.get("restarts", 0))
+        rows = _read_log(log_path, iteration)
+    else:
+        if init is not None:
+            init_info = apply_init(learner, init, n_h)
+        iteration, samples, wall_s, restarts = 0, 0, 0.0, 0
+        rows = []
+    with open(log_path, "w", newline="") as f:  # rewrite: drops rows past the checkpoint
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in cols})
+
+    sc = config.sampler
+    n_workers = sc.resolved_workers() if sc.backend != "inline" else (sc.n_workers or 1)
+    sampler = make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
+                           config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
+                           max_restarts=sc.max_restarts)
+    steps = int(math.ceil(config.ppo.batch_size / sampler.n_envs_total))
+
+    def save() -> Path:
+        payload = {
+            "iteration": iteration, "samples": samples, "wall_s": wall_s, "restarts": restarts + sampler.restarts,
+            "config": _config_json(config), "env": {"kind": spec.kind, "config": json.dumps(spec.config, default=str)},
+            "facts": ckpt.facts_to_dict(facts), "n_h": n_h, "n_tasks": n_tasks,
+            "command_weights": list(config.command_weights), "init": json.dumps(init_info),
+            "learner": learner.state_dict(),
+        }
+        ckpt.save_checkpoint(latest, payload)
+        numbered = out / f"ckpt_{iteration:06d}.pt"
+        ckpt.save_checkpoint(numbered, payload)
+        for old in sorted(out.glob("ckpt_*.pt"))[: -config.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        return latest
+
+    ran = 0
+    last_row: dict[str, Any] = {}
+    try:
+        sampler.reseed(iteration)  # checkpoint boundary (or start): episodes and worker RNGs restart
+        with open(log_path, "a", newline="") as logf:
+            writer = csv.DictWriter(logf, fieldnames=cols)
+            while samples < config.total_samples:
+                t0 = time.perf_counter()
+                noise, rate = learner.exploration(samples)
+                params = learner.policy_params(noise, rate)
+                segs = sampler.sample(params, steps)
+                t1 = time.perf_counter()
+                batch = build_batch(segs)
+                train_actor = iteration >= config.ppo.critic_warmup_iters
+                stats = learner.update(batch, noise=noise, train_actor=train_actor)
+                t2 = time.perf_counter()
+                samples += batch.n
+                iteration += 1
+                ran += 1
+                dt_iter = t2 - t0
+                wall_s += dt_iter
+                restarts_now = restarts + sampler.restarts
+                row = {"iteration": iteration, "samples": samples, "wall_s": wall_s,
+                       "samples_per_s": batch.n / dt_iter, "iter_s": dt_iter, "sample_s": t1 - t0, "update_s": t2 - t1,
+                       "env_step_s": float(np.mean([s.env_time_s for s in segs])), "restarts": restarts_now,
+                       **_episode_stats(segs, n_tasks, facts.dt, batch.task, batch.r),
+                       "actor_loss": stats["actor_loss"], "critic_loss": stats["critic_loss"],
+                       "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],
+                       "bound_loss": stats["bound_loss"], "adv_std": stats["adv_std"],
+                       "value_mean": stats["value_mean"], "target_mean": stats["target_mean"],
+                       "exp_noise": noise, "exp_rate": rate, "exp_frac": float(batch.exp.mean()),
+                       "actor_trained": stats["actor_trained"]}
+                writer.writerow(row)
+                logf.flush()
+                last_row = row
+                boundary = iteration % config.checkpoint_every == 0
+                finished = samples >= config.total_samples
+                stop = stop_after_iterations is not None and ran >= stop_after_iterations
+                if boundary or finished or stop:
+                    save()
+                if progress is not None:
+                    progress(samples, config.total_samples, "imitate", iteration=iteration,
+                             samples_per_s=row["samples_per_s"], reward_per_step=row["reward_per_step"],
+                             **{f"return_t{t}": row[f"return_t{t}"] for t in range(n_tasks)})
+                if finished or stop:
+                    break
+                if boundary:
+                    sampler.reseed(iteration)
+    finally:
+        sampler.close()
+    return TrainResult(out, iteration, samples, wall_s, latest, log_path, last_row, restarts + sampler.restarts)

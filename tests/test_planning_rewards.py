@@ -1,0 +1,81 @@
+"""Obstacle signed distances and the composable planning rewards (App. Task Configurations)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dishctl.planning.geometry import Bounds2D, ObstacleSet
+from dishctl.planning.maps import load_map
+from dishctl.planning.rewards import (
+    CollisionPenalty,
+    GoalDistanceReward,
+    GoalReachedBonus,
+    SumReward,
+    TrackingReward,
+    navigation_reward,
+)
+
+torch.set_num_threads(1)
+
+
+def one(kind, row):
+    z3, z5 = torch.zeros(0, 3), torch.zeros(0, 5)
+    t = torch.tensor([row], dtype=torch.float32)
+    return ObstacleSet(t if kind == "c" else z3, t if kind == "b" else z5, t if kind == "s" else z5, [kind])
+
+
+def test_circle_box_segment_signed_distances():
+    c = one("c", [1.0, 0.0, 0.5])
+    assert torch.allclose(c.distance(torch.tensor([[3.0, 0.0], [1.0, 0.0]])), torch.tensor([1.5, -0.5]))
+    # a 2 x 1 box rotated by 90 deg: its long side is along Y
+    b = one("b", [0.0, 0.0, 1.0, 0.5, math.pi / 2])
+    d = b.distance(torch.tensor([[1.5, 0.0], [0.0, 1.5], [0.0, 0.0], [1.5, 2.0]]))
+    assert torch.allclose(d, torch.tensor([1.0, 0.5, -0.5, math.hypot(1.0, 1.0)]), atol=1e-5)
+    s = one("s", [0.0, 0.0, 2.0, 0.0, 0.05])
+    d = s.distance(torch.tensor([[1.0, 1.0], [3.0, 0.0], [-1.0, -1.0]]))
+    assert torch.allclose(d, torch.tensor([0.95, 0.95, math.sqrt(2) - 0.05]), atol=1e-5)
+
+
+def test_min_over_many_obstacles_matches_per_obstacle():
+    spec = load_map("cluttered")
+    geo = spec.obstacle_set()
+    p = torch.rand(500, 2) * torch.tensor([14.0, 10.0]) + torch.tensor([-2.0, -5.0])
+    d_all = geo.distances(p)
+    assert d_all.shape == (500, geo.n)
+    assert torch.equal(geo.distance(p), d_all.min(dim=1).values)
+
+
+def test_tracking_reward_is_minus_squared_distance_to_the_time_indexed_reference():
+    ref = np.stack([np.arange(11) * 0.1, np.zeros(11)], axis=1)  # 1 m/s along X, 0.1 s samples
+    r = TrackingReward(ref, ref_dt=0.1, model_dt=0.1).at(0.3)
+    p = torch.tensor([[0.5, 0.0], [0.5, 0.2]])
+    # step k = 2 of a plan anchored at t0 = 0.3 s targets the reference at 0.5 s = (0.5, 0)
+    assert torch.allclose(r(2, p, torch.zeros(2)), torch.tensor([0.0, -0.04]), atol=1e-6)
+    # beyond the end the last point is held; fractional times interpolate
+    assert torch.allclose(TrackingReward(ref, 0.1)(30, torch.tensor([[1.0, 0.0]]), torch.zeros(1)), torch.zeros(1))
+    assert torch.allclose(TrackingReward(ref, 0.1).point(0.25), torch.tensor([0.25, 0.0]))
+
+
+def test_collision_penalty_inflates_obstacles_by_body_radius_and_bounds():
+    geo = one("c", [0.0, 0.0, 1.0])
+    pen = CollisionPenalty(geo, body_radius=0.3, penalty=1e5, bounds=Bounds2D(-5, 5, -5, 5))
+    p = torch.tensor([[1.2, 0.0], [1.4, 0.0], [4.8, 0.0], [0.0, -4.5]])
+    assert torch.equal(pen(1, p, torch.zeros(4)), torch.tensor([-1e5, 0.0, -1e5, 0.0]))
+
+
+def test_navigation_reward_is_the_sum_of_its_parts():
+    spec = load_map("bugtrap")
+    nav = navigation_reward(spec)
+    assert isinstance(nav, SumReward) and len(nav.parts) == 3
+    goal = spec.goal_xy
+    p = torch.tensor([[goal[0], goal[1]], [goal[0] - 3.0, goal[1]], [0.8, 0.0], [0.0, 0.0]])
+    r = nav(1, p, torch.zeros(4))
+    # at the goal: +1e4; 3 m away: -9; (0.8, 0) is 0.15 m from the closed end of the U: crash
+    assert r[0] == pytest.approx(1e4)
+    assert r[1] == pytest.approx(-9.0)
+    assert r[2] == pytest.approx(-((goal[0] - 0.8) ** 2) - 1e5, rel=1e-6)
+    assert r[3] == pytest.approx(-(goal[0] ** 2))
+    both = GoalDistanceReward(goal) + GoalReachedBonus(goal, spec.goal.radius)
+    assert torch.allclose(both(1, p, torch.zeros(4)), GoalDistanceReward(goal)(1, p, None) + GoalReachedBonus(goal, 0.5)(1, p, None))

@@ -1,0 +1,64 @@
+"""The map built into pybullet matches the planner's planar geometry, and the env reports contact
+with it."""
+
+import numpy as np
+import pybullet as pb
+import pytest
+import torch
+
+from dishctl.planning.maps import load_map, parse_map
+from dishctl.planning.scene import build_obstacles
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def client():
+    c = pb.connect(pb.DIRECT)
+    yield c
+    pb.disconnect(c)
+
+
+@pytest.mark.parametrize("name", ["bugtrap", "cluttered"])
+def test_pybullet_bodies_match_the_planar_signed_distance(client, name):
+    spec = load_map(name)
+    ids = build_obstacles(client, spec)
+    r = 0.01
+    probe = pb.createMultiBody(0.0, pb.createCollisionShape(pb.GEOM_SPHERE, radius=r, physicsClientId=client), -1, [0, 0.5, 0], physicsClientId=client)
+    rng = np.random.default_rng(0)
+    b = spec.bounds
+    pts = np.stack([rng.uniform(b.x_min, b.x_max, 300), rng.uniform(b.y_min, b.y_max, 300)], axis=1)
+    sdf = spec.obstacle_set().distance(torch.tensor(pts, dtype=torch.float32)).numpy()
+    bullet = []
+    for X, Y in pts:
+        pb.resetBasePositionAndOrientation(probe, [X, 0.5, -Y], [0, 0, 0, 1], physicsClientId=client)
+        d = [cp[8] for i in ids for cp in pb.getClosestPoints(probe, i, 20.0, physicsClientId=client)]
+        bullet.append(min(d) + r)
+    bullet = np.array(bullet)
+    near = sdf < 3.0
+    assert near.sum() > 50
+    assert np.abs(bullet[near] - sdf[near]).max() < 1e-3, np.abs(bullet - sdf).max()
+
+
+def test_env_reports_contact_with_map_obstacles():
+    from dishctl.rl.playback import c_stdout_to_stderr
+    from dishctl.sim.config import EnvConfig
+    from dishctl.sim.env import HumanoidImitationEnv
+    from dishctl.planning.scene import attach_map, reset_at
+
+    spec = parse_map({"bounds": {"x_min": -5, "x_max": 5, "y_min": -5, "y_max": 5}, "start": {"x": 0, "y": 0},
+                      "goal": {"x": 4, "y": 0}, "body_radius": 0.0,
+                      "obstacles": [{"type": "box", "center": [0.35, 0.0], "size": [0.2, 2.0]}]}, "wall-in-front")
+    with c_stdout_to_stderr():
+        env = HumanoidImitationEnv(EnvConfig())
+    try:
+        ids = attach_map(env, spec)
+        assert set(ids) == set(env.obstacle_bodies)
+        obs, info = reset_at(env, (0.0, 0.0, 0.0), seed=0, task=1, phase=0.0)
+        hits = [env.step(np.zeros(36))[4]["collision"] for _ in range(15)]
+        assert any(hits)
+        env.clear_obstacle_bodies()
+        reset_at(env, (0.0, 0.0, 0.0), seed=0, task=1, phase=0.0)
+        assert not any(env.step(np.zeros(36))[4]["collision"] for _ in range(15))
+    finally:
+        env.close()

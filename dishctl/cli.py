@@ -277,13 +277,20 @@ def play(
         if as_json:
             sys.stdout.write(json.dumps(rows, indent=2) + "\n")
             return
+        cols = [("episode", "ep"), ("task", "task"), ("h", "h"), ("phase", "phase0"), ("seconds", "alive s"),
+                ("fell", "fell"), ("mean_reward", "reward"), ("distance", "dist m"), ("yaw_rate", "yaw rad/s")]
+        cols = [(k, label) for k, label in cols if rows and k in rows[0]]
         t = Table(title=f"play {policy}")
-        keys = list(rows[0].keys()) if rows else []
-        for k in keys:
-            t.add_column(k, justify="right")
+        for _, label in cols:
+            t.add_column(label, justify="right", no_wrap=True)
         for r in rows:
-            t.add_row(*[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k in keys])
+            t.add_row(*[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in cols])
         out.print(t)
+        if rows:
+            alive = sum(not r.get("fell", False) for r in rows)
+            mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)  # noqa: E731
+            out.print(f"survived {alive}/{len(rows)}; mean seconds {mean('seconds'):.2f}, "
+                      f"reward {mean('mean_reward'):.3f}, distance {mean('distance'):.2f} m")
 
     _guard(go)
 

@@ -3,16 +3,18 @@
 Each configuration runs in a fresh subprocess (thread settings such as OMP_WAIT_POLICY only take
 effect before torch loads), rounds are interleaved so load from other processes hits every
 configuration alike, and the best round counts. The named baseline is `naive`: a straightforward
-torch port of the authors' TF-1 graph (dense layer onto A/b/sigma entries + batched matmuls, the
-Gaussian log-density composed from autograd ops, particle histories concatenated and gathered at
-every resampling). Ratios are against it, measured in the same run.
+torch port of the authors' TF-1 graph (a dense layer onto the entries of A/b/sigma + batched
+matmuls, the Gaussian log-density composed from autograd ops, particle histories concatenated and
+gathered at every resampling), with torch's intra-op threads. Ratios are against it, in the same run.
 
     .venv/bin/python benchmarks/latent_throughput.py                 # table + breakdown
     .venv/bin/python benchmarks/latent_throughput.py --rounds 5 --batch 128 --threads 2
 
-Configurations: naive / dish (fused kernels, full gradient through the adaptations, the default) /
-dish-envelope (adaptations without a graph), each with the given threads, plus dish at 1 thread;
-`omp=passive` is libgomp's default wait policy, `omp=active` spins (OMP_WAIT_POLICY=ACTIVE).
+Rows: `dish` is what `fit` runs (fused kernels, full gradient through the adaptations, the batch
+split into one shard per thread, one intra-op thread each); `dish-envelope` runs the adaptations
+without a graph; `intraop` rows use torch's OpenMP threads instead of shards, with libgomp's
+default (`passive`) or spinning (`active`, OMP_WAIT_POLICY=ACTIVE) wait policy. The breakdown splits
+one single-thread step into its parts (CPU time of the thread, so other load barely shifts it).
 """
 
 from __future__ import annotations
@@ -116,22 +118,25 @@ def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int):
     return step
 
 
-def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt_grad: str):
+def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt_grad: str, shards: int = 1):
+    """One optimiser step as `dishctl.latent.train.fit` takes it (ShardedStep over `shards` threads)."""
     import torch
 
     from dishctl.latent.apiae import DishModel
     from dishctl.latent.config import APIAEConfig
     from dishctl.latent.io import ModelMeta
+    from dishctl.latent.train import Batch, ShardedStep
 
     model = DishModel(APIAEConfig(K=K, L=L, R=R, adapt_grad=adapt_grad), ModelMeta("bench", n_x), seed=seed)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     g = torch.Generator().manual_seed(seed)
     xn, h = torch.randn(B, K, n_x, generator=g), torch.randn(B, K - 1, 1, generator=g)
+    batch = Batch(xn, h, torch.zeros(B, K - 1, 1))
+    sharded = ShardedStep(shards)
 
     def step():
-        loss = -model.elbo_normalised(xn, h, g).elbo.mean()
         opt.zero_grad()
-        loss.backward()
+        sharded(model, batch, g)
         opt.step()
 
     return step, model, xn, h, g, opt
@@ -140,12 +145,14 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
 def worker(args: argparse.Namespace) -> None:
     import torch
 
-    torch.set_num_threads(args.threads)
+    shards = args.threads if args.par == "shards" else 1
+    torch.set_num_threads(1 if args.par == "shards" else args.threads)
     B, K, n_x, L, R = args.batch, 10, 90, 32, 4
     if args.impl == "naive":
         step = naive_step_factory(B, K, n_x, L, R, 0)
     else:
-        step = dish_step_factory(B, K, n_x, L, R, 0, "envelope" if args.impl == "dish-envelope" else "full")[0]
+        step = dish_step_factory(B, K, n_x, L, R, 0, "envelope" if args.impl == "dish-envelope" else "full",
+                                 shards)[0]
     step()
     step()  # warm-up
     best = math.inf
@@ -227,13 +234,13 @@ def breakdown(args: argparse.Namespace) -> None:
     print(json.dumps({"rows": rows, "gen_gflop": flops_gen / 1e9, "batch": B}))
 
 
-def run_sub(impl: str, threads: int, omp: str, batch: int, reps: int) -> dict:
+def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("OMP_WAIT_POLICY", None)
     if omp == "active":
         env["OMP_WAIT_POLICY"] = "ACTIVE"
-    cmd = [sys.executable, __file__, "--worker", "--impl", impl, "--threads", str(threads), "--batch", str(batch),
-           "--reps", str(reps)]
+    cmd = [sys.executable, __file__, "--worker", "--impl", impl, "--threads", str(threads), "--par", par,
+           "--batch", str(batch), "--reps", str(reps)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -245,6 +252,7 @@ def main() -> None:
     ap.add_argument("--breakdown-only", action="store_true", help="only the per-component breakdown")
     ap.add_argument("--impl", default="dish")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--par", default="shards", help=argparse.SUPPRESS)
     ap.add_argument("--batch", type=int, default=128, help="windows per optimiser step")
     ap.add_argument("--reps", type=int, default=4, help="timed steps per round (best counts)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per configuration")
@@ -258,21 +266,23 @@ def main() -> None:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     if not args.breakdown_only:
         t = args.threads
-        configs = [("naive", t, "active"), ("dish", t, "active"), ("dish-envelope", t, "active"),
-                   ("naive", t, "passive"), ("dish", t, "passive"), ("dish", 1, "passive")]
+        # (impl, threads, parallelism, OMP wait policy); the first row is the named baseline.
+        configs = [("naive", t, "intraop", "passive"), ("naive", t, "intraop", "active"), ("naive", 1, "intraop", "passive"),
+                   ("dish", t, "shards", "passive"), ("dish-envelope", t, "shards", "passive"),
+                   ("dish", t, "intraop", "passive"), ("dish", t, "intraop", "active"), ("dish", 1, "intraop", "passive")]
         best: dict[tuple, dict] = {}
         for _ in range(args.rounds):
             for c in configs:
-                r = run_sub(c[0], c[1], c[2], args.batch, args.reps)
+                r = run_sub(c[0], c[1], c[2], c[3], args.batch, args.reps)
                 if c not in best or r["windows_per_s"] > best[c]["windows_per_s"]:
                     best[c] = r
+        base = best[configs[0]]
         print(f"APIAE training step, K=10 n_x=90 L=32 R=4, batch {args.batch} windows, Adam step included "
-              f"(best of {args.rounds} rounds x {args.reps} steps)")
-        print(f"{'impl':15s} {'threads':>7s} {'omp':>8s} {'step ms':>9s} {'windows/s':>10s} {'x naive':>8s}")
+              f"(best of {args.rounds} rounds x {args.reps} steps); load average now {os.getloadavg()[0]:.1f}")
+        print(f"{'impl':15s} {'threads':>7s} {'parallel':>9s} {'omp':>8s} {'step ms':>9s} {'windows/s':>10s} {'x naive':>8s}")
         for c in configs:
-            base = best[("naive", c[1], c[2])] if ("naive", c[1], c[2]) in best else best[("naive", t, "passive")]
             r = best[c]
-            print(f"{c[0]:15s} {c[1]:7d} {c[2]:>8s} {r['step_ms']:9.1f} {r['windows_per_s']:10.1f} "
+            print(f"{c[0]:15s} {c[1]:7d} {c[2]:>9s} {c[3]:>8s} {r['step_ms']:9.1f} {r['windows_per_s']:10.1f} "
                   f"{r['windows_per_s'] / base['windows_per_s']:8.2f}")
     out = subprocess.run([sys.executable, __file__, "--breakdown-worker", "--batch", str(args.batch)],
                          env=env, capture_output=True, text=True, check=True)

@@ -4,7 +4,7 @@ same run.
 
     .venv/bin/pip install pytorch-mppi        # benchmark only, not a dishctl dependency
     PYTHONPATH=. .venv/bin/python benchmarks/planner.py [--particles 1024] [--horizon 50]
-        [--threads 2] [--seconds 5] [--model PATH] [--out results.json]
+        [--threads 1] [--seconds 5] [--reward follow|navigate] [--model PATH] [--out results.json]
 
 The model is `dishctl.latent.apiae.DishModel` at the paper's sizes (n_z = 3, 16 linear models,
 tanh(128) generative net, 90 vel90 features), randomly initialised unless --model gives a trained
@@ -113,17 +113,22 @@ def interleaved(fns: dict, seconds: float, min_rounds: int = 5) -> dict[str, dic
     for f in fns.values():
         f()  # warm-up
     times: dict[str, list[float]] = {k: [] for k in fns}
+    cpu: dict[str, list[float]] = {k: [] for k in fns}
     t_end = time.perf_counter() + seconds * len(fns)
     while min(len(v) for v in times.values()) < min_rounds or time.perf_counter() < t_end:
         for k, f in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             f()
             times[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
     out = {}
     for k, v in times.items():
-        med = float(np.median(v))
+        med, cmed = float(np.median(v)), float(np.median(cpu[k]))
+        # CPU time of this process: what a call costs on a core of its own (other processes on a
+        # shared machine stretch the wall time, not this)
         out[k] = {"plans_per_s": 1.0 / med, "ms_median": 1e3 * med, "ms_p10": 1e3 * float(np.percentile(v, 10)),
-                  "ms_p90": 1e3 * float(np.percentile(v, 90)), "calls": len(v)}
+                  "ms_p90": 1e3 * float(np.percentile(v, 90)), "cpu_ms_median": 1e3 * cmed,
+                  "plans_per_cpu_s": 1.0 / cmed if cmed > 0 else float("inf"), "calls": len(v)}
     return out
 
 
@@ -131,7 +136,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--particles", type=int, default=1024)
     ap.add_argument("--horizon", type=int, default=50)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: on a shared 2-core machine a second thread contends)")
     ap.add_argument("--seconds", type=float, default=5.0, help="timing per row (rows are interleaved)")
     ap.add_argument("--reward", choices=["follow", "navigate"], default="follow")
     ap.add_argument("--model", default=None, help="trained DISH model file (default: random init)")
@@ -230,14 +235,16 @@ def main(argv=None):
     if "mppi" in rows:
         out["ratio_pf_over_mppi"] = rows["pf_rollout"]["plans_per_s"] / rows["mppi"]["plans_per_s"]
         out["ratio_pf_over_mppi_folded"] = rows["pf_rollout_folded"]["plans_per_s"] / rows["mppi_folded"]["plans_per_s"]
+        out["ratio_pf_over_mppi_cpu"] = rows["pf_rollout"]["plans_per_cpu_s"] / rows["mppi"]["plans_per_cpu_s"]
     print(f"{out['model']}\nN = {N} particles x K = {K} steps, reward '{args.reward}', {args.threads} threads, "
           f"torch {torch.__version__}, pytorch-mppi {mppi_info}, load average {out['loadavg_1min']:.2f}")
     for k, v in rows.items():
-        print(f"  {k:<20s} {v['plans_per_s']:8.1f} plans/s  (median {v['ms_median']:6.1f} ms/plan, "
-              f"p10-p90 {v['ms_p10']:.1f}-{v['ms_p90']:.1f} ms, {v['calls']} calls)")
+        print(f"  {k:<20s} {v['plans_per_s']:6.1f} plans/s wall (median {v['ms_median']:6.1f} ms, p10-p90 "
+              f"{v['ms_p10']:.1f}-{v['ms_p90']:.1f})   {v['plans_per_cpu_s']:6.1f} plans per CPU-s "
+              f"({v['cpu_ms_median']:.1f} ms)   {v['calls']} calls")
     if "ratio_pf_over_mppi" in out:
-        print(f"  ratio pf_rollout / mppi = {out['ratio_pf_over_mppi']:.2f}   "
-              f"(folded model: {out['ratio_pf_over_mppi_folded']:.2f})")
+        print(f"  ratio pf_rollout / mppi = {out['ratio_pf_over_mppi']:.2f} wall, {out['ratio_pf_over_mppi_cpu']:.2f} CPU   "
+              f"(folded model: {out['ratio_pf_over_mppi_folded']:.2f} wall)")
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2))
     return out

@@ -8,6 +8,7 @@ paths_<model>_<task>.png; the manifest metrics hold Table Comp1.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -69,15 +70,15 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
     """Rich tables of Comp1 (averaged over tasks) and Comp2 (per task)."""
     from rich.table import Table
 
-    t1 = Table(title="Table Comp1: trajectory following, RMS [m] (mean ± std over episodes; F = fell)")
-    t1.add_column("model")
-    for m in ("reconstruction", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
-        t1.add_column(m, justify="right")
+    t1 = Table(title="Table Comp1: trajectory following, RMS in metres (mean ± std over episodes; F = fell)")
+    t1.add_column("model", no_wrap=True)
+    for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
+        t1.add_column(m, justify="right", no_wrap=True)
     for r in comp1:
         t1.add_row(r["model"], *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}")
     t2 = Table(title="Table Comp2: per task")
     for c in ("model", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
-        t2.add_column(c, justify="left" if c in ("model", "task") else "right")
+        t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True)
     for r in comp2:
         t2.add_row(r["model"], r["task"], *[fmt_cell(r, m) for m in METRICS[1:]], f"{r['falls']}/{r['episodes']}")
     return t1, t2
@@ -108,6 +109,8 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     stage_cfg = {"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"), "policy": policy}
     done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:
+        m = json.loads(done.artifact.file("metrics.json").read_text())
+        done.summary = {"lines": list(comp_tables(m["comp1"], m["comp2"]))}
         return done
     with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
         env, _ = make_env(cfg, ec.episode_s)

@@ -91,7 +91,7 @@ def test_worker_error_is_reported_not_hidden():
             local.sample(bad, 5)
 
 
-def test_ray_backend_matches_local():
+def test_ray_backend_matches_inline_and_replaces_dead_actors():
     ray = pytest.importorskip("ray")
     spec = EnvSpec("toy", ToyEnvConfig(episode_steps=30).model_dump())
     p = _params()
@@ -102,6 +102,9 @@ def test_ray_backend_matches_local():
         s = make_sampler("ray", spec, 2, 2, 7, W, [0, 1, 2])
         s.reseed(3)
         b = s.sample(p, 40)
+        ray.kill(s.actors[0])  # a dead Ray actor is replaced too
+        c = s.sample(p, 40)
+        assert s.restarts == 1 and [seg.restart for seg in c] == [1, 0]
         s.close()
     finally:
         ray.shutdown()

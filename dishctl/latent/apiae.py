@@ -155,7 +155,7 @@ class DishModel(InternalModel):
                 with torch.no_grad():
                     idx = torch.where(need.unsqueeze(1), systematic_resample(logw, generator), arange_L)
                 z = z.gather(1, idx.unsqueeze(-1).expand(B, L, n_z))
-                logw = torch.where(need.unsqueeze(1), torch.full_like(logw, -log_L), logw)
+                logw = logw.masked_fill(need.unsqueeze(1), -log_L)
                 ancestors.append(idx)
             else:
                 ancestors.append(None)

@@ -66,7 +66,8 @@ class FitLatentConfig(StrictModel):
     eval_every: int = Field(10, ge=1, description="Evaluate held-out ELBO / reconstruction every N epochs.")
     eval_windows: int = Field(512, ge=1, description="Held-out windows used per evaluation.")
     checkpoint_every: int = Field(50, ge=1, description="Write a resumable checkpoint every N epochs.")
-    num_threads: int = Field(2, ge=1, description="torch.set_num_threads for the fit.")
+    num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
+                             "shards computed in parallel, one torch intra-op thread each.")
     device: str = Field("cpu", description="Torch device (cpu, cuda).")
     seed: int = Field(0, description="Seed of initialisation, shuffling and sampling.")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")

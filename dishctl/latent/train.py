@@ -33,6 +33,55 @@ from dishctl.latent.rollouts import WindowSet
 ProgressFn = Callable[..., None]
 
 
+class ShardedStep:
+    """Loss and gradient of a batch, split into `n` shards computed by `n` Python threads.
+
+    Intra-op threading of torch (OpenMP) synchronises at every op; for the APIAE's thousands of
+    mid-sized ops per step that costs more than it gains (and on a virtual machine a sleeping
+    worker can take a whole scheduler tick to wake). Data parallelism over shards with one intra-op
+    thread each keeps every core busy with independent work: torch releases the GIL inside ops and
+    autograd accumulates the shards' gradients into .grad thread-safely. Each shard gets its own
+    generator seeded from the caller's, so results do not depend on thread timing."""
+
+    def __init__(self, n: int):
+        self.n = max(1, int(n))
+        self.pool = None
+        if self.n > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(self.n, thread_name_prefix="fit-shard")
+
+    def __call__(self, model: InternalModel, batch: "Batch", gen: torch.Generator) -> tuple[float, dict[str, float]]:
+        B = batch.xn.shape[0]
+        n = min(self.n, B)
+        if n == 1 or self.pool is None:
+            loss, stats = model.loss(batch, gen)
+            if not torch.isfinite(loss):
+                return math.nan, stats
+            loss.backward()
+            return loss.item(), stats
+        seeds = torch.randint(0, 2**62, (n,), generator=gen).tolist()
+        bounds = np.linspace(0, B, n + 1).astype(int)
+
+        def work(i: int) -> tuple[float, dict[str, float], float]:
+            sl = slice(int(bounds[i]), int(bounds[i + 1]))
+            shard = Batch(batch.xn[sl], batch.h[sl], batch.a_n[sl])
+            w = (sl.stop - sl.start) / B
+            loss, stats = model.loss(shard, torch.Generator().manual_seed(int(seeds[i])))
+            if torch.isfinite(loss):
+                (loss * w).backward()
+            return loss.item(), stats, w
+
+        out = list(self.pool.map(work, range(n)))
+        total = sum(l * w for l, _, w in out)
+        stats = {k: sum(st[k] * w for _, st, w in out) for k in out[0][1]}
+        return total, stats
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
 @dataclass
 class Batch:
     """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a)."""
@@ -121,9 +170,14 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     """Fit cfg.model on `train`, evaluating on `held`. Resumes from `checkpoint` if it exists."""
     _check_windows(train, cfg, "training windows")
     _check_windows(held, cfg, "held-out windows")
-    torch.set_num_threads(cfg.num_threads)
+    # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.
     device = cfg.device
+    n_shards = cfg.num_threads if device == "cpu" else 1
+    torch.set_num_threads(1 if n_shards > 1 else cfg.num_threads)
     gen = torch.Generator().manual_seed(cfg.seed)
+    if model is not None and (model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x):
+        raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
+                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
     if model is None:
         model = make_model(cfg, train.meta)
         model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
@@ -148,6 +202,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     n, B = len(tr), min(cfg.batch_size, len(tr))
     stopped = "epochs"
     t_start = time.perf_counter() - elapsed
+    sharded = ShardedStep(n_shards)
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         perm = torch.randperm(n, generator=gen)
@@ -155,12 +210,11 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
         steps = skipped = 0
         for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
             batch = tr.batch(perm[i:i + B].to(device))
-            loss, stats = model.loss(batch, gen)
-            if not torch.isfinite(loss):
+            opt.zero_grad(set_to_none=True)
+            loss, stats = sharded(model, batch, gen)
+            if not math.isfinite(loss):
                 skipped += 1
                 continue
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
             if cfg.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
@@ -186,6 +240,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
         if over_time:
             stopped = "max_seconds"
             break
+    sharded.close()
     final = evaluate(model, ho, seed=cfg.seed + 12345)
     wps = [r["windows_per_s"] for r in curve]
     metrics = {
@@ -321,7 +376,8 @@ def plot_rollouts(model: InternalModel, held: WindowSet, path: str | Path, h_val
                 a = held.a_mean + 0.5 * held.a_std * rng.standard_normal(held.a_mean.shape)
                 u = np.repeat(a[None].astype(np.float32), steps, 0)
             states = open_loop(model, held.x[i], u, 1, gen)  # (S+1, 1, n_state)
-            rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
+            with torch.no_grad():
+                rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
             pose = root_path(rm[:-1], model.dt)
             finals.append(pose[-1, 0, 2])
             colour = cmap((hv - hmin) / (hmax - hmin + 1e-9)) if model.control == "h" else None

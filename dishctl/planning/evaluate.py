@@ -160,7 +160,7 @@ def fmt_cell(row: dict, metric: str) -> str:
     if metric in ("ref_true", "plan_true") and row["fell"]:
         return "F"
     v, s = row[metric], row[metric + "_std"]
-    return "nan" if not np.isfinite(v) else f"{v:.4f} ± {s:.4f}"
+    return "nan" if not np.isfinite(v) else f"{v:.4f}±{s:.4f}"
 
 
 def run_following_episode(

@@ -16,7 +16,12 @@ Iterating the pass around the previous u* is adaptive path-integral control; `re
 keeps the weights only (the cross-entropy flavour). Everything is (N, ...) tensors: there is no
 Python loop over particles, only over the K_plan steps.
 
-Weights are kept as log-weights and normalised with logsumexp, so rewards of -1e5 (crash) for all
+Two choices beyond the algorithm box, both configurable (PlannerConfig): the exploration noise
+can be held for `hold_steps` model steps (the controller holds each command for a whole
+replanning period, 10 steps at 1 Hz, and the plan should predict that), and the nominal u_nom is
+the previous plan shifted by the elapsed time (`warm_start`; u_nom = 0 reproduces Alg. 1).
+
+Weights are kept as log-weights shifted by their maximum, so rewards of -1e5 (crash) for all
 particles do not produce NaNs.
 """
 
@@ -85,6 +90,12 @@ class ParticlePlanner:
         self.model = model
         self.cfg = config or PlannerConfig()
         self.device = torch.device(self.cfg.device)
+        if generator is not None and generator.device.type != self.device.type:
+            # torch draws on a device only from a generator of that device: derive one, seeded
+            # from the given generator so the run stays reproducible
+            g = torch.Generator(device=self.device)
+            g.manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
+            generator = g
         self.generator = generator
         self.dt = float(model.dt)
         self.n_u = int(model.n_u)

@@ -12,7 +12,8 @@ gathered at every resampling), with torch's intra-op threads. Ratios are against
 
 Rows: `dish` is what `fit` runs (fused kernels, full gradient through the adaptations, the batch
 split into one shard per thread, one intra-op thread each); `dish-envelope` runs the adaptations
-without a graph; `intraop` rows use torch's OpenMP threads instead of shards, with libgomp's
+without a graph; `-bf16` lets oneDNN compute the fp32 matmuls in bf16 (fit-latent's
+`matmul_precision: bf16`); `intraop` rows use torch's OpenMP threads instead of shards, with libgomp's
 default (`passive`) or spinning (`active`, OMP_WAIT_POLICY=ACTIVE) wait policy. The breakdown splits
 one single-thread step into its parts (CPU time of the thread, so other load barely shifts it).
 """
@@ -145,6 +146,8 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
 def worker(args: argparse.Namespace) -> None:
     import torch
 
+    if args.bf16:
+        torch.backends.mkldnn.matmul.fp32_precision = "bf16"
     shards = args.threads if args.par == "shards" else 1
     torch.set_num_threads(1 if args.par == "shards" else args.threads)
     B, K, n_x, L, R = args.batch, 10, 90, 32, 4
@@ -235,12 +238,14 @@ def breakdown(args: argparse.Namespace) -> None:
 
 
 def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int) -> dict:
+    bf16 = impl.endswith("-bf16")
+    impl = impl.removesuffix("-bf16")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("OMP_WAIT_POLICY", None)
     if omp == "active":
         env["OMP_WAIT_POLICY"] = "ACTIVE"
     cmd = [sys.executable, __file__, "--worker", "--impl", impl, "--threads", str(threads), "--par", par,
-           "--batch", str(batch), "--reps", str(reps)]
+           "--batch", str(batch), "--reps", str(reps)] + (["--bf16"] if bf16 else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -253,6 +258,7 @@ def main() -> None:
     ap.add_argument("--impl", default="dish")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--par", default="shards", help=argparse.SUPPRESS)
+    ap.add_argument("--bf16", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--batch", type=int, default=128, help="windows per optimiser step")
     ap.add_argument("--reps", type=int, default=4, help="timed steps per round (best counts)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per configuration")
@@ -268,7 +274,8 @@ def main() -> None:
         t = args.threads
         # (impl, threads, parallelism, OMP wait policy); the first row is the named baseline.
         configs = [("naive", t, "intraop", "passive"), ("naive", t, "intraop", "active"), ("naive", 1, "intraop", "passive"),
-                   ("dish", t, "shards", "passive"), ("dish-envelope", t, "shards", "passive"),
+                   ("dish", t, "shards", "passive"), ("dish-bf16", t, "shards", "passive"),
+                   ("dish-envelope", t, "shards", "passive"),
                    ("dish", t, "intraop", "passive"), ("dish", t, "intraop", "active"), ("dish", 1, "intraop", "passive")]
         best: dict[tuple, dict] = {}
         for _ in range(args.rounds):

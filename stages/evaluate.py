@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from dishctl.errors import ArtifactError
 from dishctl.planning.config import EvaluateConfig
 from dishctl.planning.evaluate import METRICS, fmt_cell, humanoid_following, write_report
@@ -112,6 +114,7 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
         m = json.loads(done.artifact.file("metrics.json").read_text())
         done.summary = {"lines": list(comp_tables(m["comp1"], m["comp2"]))}
         return done
+    torch.set_num_threads(ec.num_threads)
     with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
         env, _ = make_env(cfg, ec.episode_s)
         try:

@@ -12,6 +12,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from dishctl.errors import ConfigError
 from dishctl.planning.config import NavigateConfig
 from dishctl.planning.maps import load_map
@@ -52,6 +54,7 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:
         return done
+    torch.set_num_threads(nc.num_threads)
     with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
         env, _ = make_env(cfg, spec.time_limit)
         try:

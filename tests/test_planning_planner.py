@@ -1,7 +1,5 @@
 """The particle-filter planner (Algorithm 1) on models of known dynamics."""
 
-import math
-
 import numpy as np
 import pytest
 import torch

@@ -264,7 +264,8 @@ class DishModel(InternalModel):
         Runs the APIAE inference (R passes) on the last min(T, K) frames with max(n, L)
         particles and resamples n of the final particles by their weights. `h_hist` (T, n_h) are
         the commands that were applied (the last one is unused); None means h = 0."""
-        x_hist = torch.as_tensor(x_hist, dtype=torch.float32)
+        dev = self.x_mean.device
+        x_hist = torch.as_tensor(x_hist, dtype=torch.float32, device=dev)
         if x_hist.dim() != 2 or x_hist.shape[1] != self.n_x or x_hist.shape[0] < 1:
             raise DataError(f"x_hist must be (T >= 1, {self.n_x}), got {tuple(x_hist.shape)}")
         if not torch.isfinite(x_hist).all():
@@ -272,14 +273,14 @@ class DishModel(InternalModel):
         T = min(x_hist.shape[0], self.cfg.K)
         xn = self.normalise(x_hist[-T:]).unsqueeze(0)  # (1, T, n_x)
         if h_hist is None:
-            h = torch.zeros(1, T - 1, self.n_u)
+            h = torch.zeros(1, T - 1, self.n_u, device=dev)
         else:
-            h = torch.as_tensor(h_hist, dtype=torch.float32).reshape(-1, self.n_u)[-T:][:-1].unsqueeze(0)
+            h = torch.as_tensor(h_hist, dtype=torch.float32, device=dev).reshape(-1, self.n_u)[-T:][:-1].unsqueeze(0)
         L = max(int(n), self.cfg.L)
         with torch.no_grad():
             if T == 1:
                 mu0, var0, _ = self.inf(xn)
-                z = mu0 + var0.sqrt() * torch.randn(L, self.n_z, generator=generator)
+                z = mu0 + var0.sqrt() * torch.randn(L, self.n_z, generator=generator, device=dev)
                 logw = -self.gen.nll(z.unsqueeze(0), xn[:, 0])  # (1, L): condition on the frame
                 logw = logw - torch.logsumexp(logw, 1, keepdim=True)
                 z_last = z.unsqueeze(0)

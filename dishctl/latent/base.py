@@ -36,10 +36,12 @@ class InternalModel(nn.Module):
     dt: float = 0.1
 
     def initial_state(
-        self, x_hist: torch.Tensor, n: int, generator: torch.Generator | None = None
+        self, x_hist: torch.Tensor, n: int, generator: torch.Generator | None = None,
+        h_hist: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample `n` particles of the state given raw features `x_hist` (T, n_x) of the last T
-        model steps (oldest first). Returns (n, n_state)."""
+        model steps (oldest first). Returns (n, n_state). Optional `h_hist` (T, n_h): the commands
+        applied at those steps (models conditioned on h use them; None means h = 0)."""
         raise NotImplementedError
 
     def step(

@@ -69,6 +69,9 @@ class FitLatentConfig(StrictModel):
     num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
                              "shards computed in parallel, one torch intra-op thread each.")
     device: str = Field("cpu", description="Torch device (cpu, cuda).")
+    matmul_precision: Literal["fp32", "bf16"] = Field(
+        "fp32", description="CPU fp32 matmuls computed in bf16 by oneDNN (fp32 in/out; ~2x faster matmuls on "
+        "CPUs with AMX/AVX512-BF16, ~0.3% relative error); fp32 = exact.")
     seed: int = Field(0, description="Seed of initialisation, shuffling and sampling.")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")

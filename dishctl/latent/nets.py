@@ -85,10 +85,11 @@ class _GaussianNLL(torch.autograd.Function):
     """-log N(x | mu(z), diag(exp(2 ls(z)))) summed over features, for particles z (B, L, n_z)
     and one observation per window x (B, n_x). Forward and backward in a handful of kernels.
 
-    The mean and log-std halves of the output layer are separate contiguous matmuls (elementwise
-    kernels on strided halves of one output are several times slower on CPU). The log-std is
-    floored at `ls_min` (clamp, zero gradient below it), so a feature the model explains exactly
-    (e.g. a constant one) cannot drive the likelihood to infinity.
+    The mean and log-std halves of the output layer are separate contiguous matmuls, and every
+    elementwise pass runs on contiguous memory (on CPU strided passes, and comparisons producing
+    bool masks, are several times slower). The log-std is floored at `ls_min` (clamp, zero
+    gradient below it), so a feature the model explains exactly (e.g. a constant one) cannot drive
+    the likelihood to infinity.
     """
 
     @staticmethod
@@ -98,33 +99,28 @@ class _GaussianNLL(torch.autograd.Function):
         N = B * L
         z2 = z.reshape(N, n_z)
         hid = torch.addmm(b1, z2, W1.t()).tanh_()  # (N, H)
-        mu = torch.addmm(b2[:n_x], hid, W2[:n_x].t()).view(B, L, n_x)
-        ls = torch.addmm(b2[n_x:], hid, W2[n_x:].t()).view(B, L, n_x)
-        ls.clamp_min_(ls_min)
-        e = torch.sub(x.unsqueeze(1), mu, out=mu)  # e = x - mu (reuses mu's memory)
-        # D = d nll / d [mu, ls] (N, 2 n_x), kept contiguous so the backward is two big matmuls:
-        # d/dmu = -e/var ; d/dls = 1 - e^2/var, zero where the floor is active.
-        D = torch.empty(N, 2 * n_x, dtype=z.dtype)
-        q = D[:, :n_x].view(B, L, n_x)
-        torch.mul(ls.mul(-2.0).exp_(), e, out=q)  # q = e / var
-        nll = torch.sum(ls, -1)
-        e.mul_(q)  # e <- e^2 / var
-        nll.add_(e.sum(-1), alpha=0.5).add_(0.5 * n_x * LOG_2PI)  # (B, L)
+        e = torch.addmm(b2[:n_x], hid, W2[:n_x].t())  # mu, then e = mu - x in place
+        ls = torch.addmm(b2[n_x:], hid, W2[n_x:].t()).clamp_min_(ls_min)
+        e.view(B, L, n_x).sub_(x.unsqueeze(1))
+        g_mu = torch.mul(ls, -2.0).exp_().mul_(e)  # d nll / d mu = (mu - x) / var
+        eq = e.mul_(g_mu)  # (mu - x)^2 / var
+        nll = ls.sum(-1).add_(eq.sum(-1), alpha=0.5).add_(0.5 * n_x * LOG_2PI).view(B, L)
         free = ls.sub_(ls_min).sign_()  # 1 where the log-std has a gradient, 0 where clamped
-        torch.mul(e.neg_().add_(1.0), free, out=D[:, n_x:].view(B, L, n_x))
-        q.neg_()
-        ctx.save_for_backward(z2, hid, D, W1, W2)
+        g_ls = torch.addcmul(free, free, eq, value=-1.0, out=free)  # d nll / d ls = 1 - e^2/var
+        ctx.save_for_backward(z2, hid, g_mu, g_ls, W1, W2)
         return nll
 
     @staticmethod
     def backward(ctx, g):  # type: ignore[override]
-        z2, hid, D, W1, W2 = ctx.saved_tensors
-        N = D.shape[0]
-        G = D * g.reshape(N, 1)  # (N, 2 n_x)
-        dW2 = G.t() @ hid  # (2 n_x, H)
-        ones = torch.ones(1, N, dtype=G.dtype)
-        db2 = (ones @ G).view(-1)
-        dpre = torch.ops.aten.tanh_backward(G @ W2, hid)  # (N, H): (G W2) * (1 - hid^2)
+        z2, hid, g_mu, g_ls, W1, W2 = ctx.saved_tensors
+        N, n_x = g_mu.shape
+        gcol = g.reshape(N, 1)
+        G_mu, G_ls = g_mu * gcol, g_ls * gcol  # (N, n_x) each
+        dW2 = torch.cat([G_mu.t() @ hid, G_ls.t() @ hid], dim=0)  # (2 n_x, H)
+        ones = torch.ones(1, N, dtype=g.dtype, device=g.device)
+        db2 = torch.cat([ones @ G_mu, ones @ G_ls], dim=1).view(-1)
+        dhid = (G_mu @ W2[:n_x]).addmm_(G_ls, W2[n_x:])  # (N, H)
+        dpre = torch.ops.aten.tanh_backward(dhid, hid)  # dhid * (1 - hid^2)
         dW1 = dpre.t() @ z2
         db1 = (ones @ dpre).view(-1)
         dz = (dpre @ W1).view(g.shape[0], g.shape[1], -1) if ctx.needs_input_grad[0] else None
@@ -145,7 +141,7 @@ class _LocallyLinearStep(torch.autograd.Function):
         N, n_z = z.shape
         alpha = torch.softmax(torch.addmm(cg, z, Wg.t()), dim=-1)  # (N, n_m)
         C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
-        phi = torch.cat([z, torch.ones(N, 1, dtype=z.dtype), v], dim=1)  # (N, P)
+        phi = torch.cat([z, torch.ones(N, 1, dtype=z.dtype, device=z.device), v], dim=1)  # (N, P)
         z_new = torch.bmm(phi.unsqueeze(1), C).view(N, n_z).mul_(dt).add_(z)
         ctx.dt = dt
         ctx.save_for_backward(z, alpha, phi, C, Wg, Mv)

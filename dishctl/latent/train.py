@@ -11,6 +11,7 @@ coloured by the command (the paper's Fig. latent).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -165,9 +166,30 @@ def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, ep
     tmp.replace(path)
 
 
+@contextlib.contextmanager
+def matmul_precision(mode: str):
+    """Temporarily let oneDNN compute fp32 CPU matmuls in bf16 ('bf16'), or keep them exact ('fp32')."""
+    flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    if mode == "fp32" or flags is None or not hasattr(flags, "fp32_precision"):
+        yield
+        return
+    old = flags.fp32_precision
+    flags.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        flags.fp32_precision = old
+
+
 def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
         checkpoint: str | Path | None = None, model: InternalModel | None = None) -> FitResult:
     """Fit cfg.model on `train`, evaluating on `held`. Resumes from `checkpoint` if it exists."""
+    with matmul_precision(cfg.matmul_precision):
+        return _fit(train, held, cfg, progress, checkpoint, model)
+
+
+def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None,
+         checkpoint: str | Path | None, model: InternalModel | None) -> FitResult:
     _check_windows(train, cfg, "training windows")
     _check_windows(held, cfg, "held-out windows")
     # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.

@@ -21,7 +21,6 @@ map's inflated obstacles.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import torch

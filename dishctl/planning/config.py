@@ -70,6 +70,7 @@ class EvaluateConfig(StrictModel):
     )
     controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig(replan_hz=1.0), description="Controller settings (1 Hz replanning).")
     plots: bool = Field(True, description="Write plots of reference, planned and executed paths.")
+    num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
 
 
 class NavigateConfig(StrictModel):
@@ -94,4 +95,5 @@ class NavigateConfig(StrictModel):
         description="Controller settings (4 Hz replanning).",
     )
     video: bool = Field(False, description="Render an mp4 with pybullet's headless camera.")
+    num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
     video_fps: int = Field(30, gt=0, description="Video frame rate.")

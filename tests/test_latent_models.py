@@ -94,7 +94,7 @@ def test_gradients_reach_every_parameter_in_both_modes():
         loss.backward()
         for name, p in model.named_parameters():
             assert p.grad is not None and torch.isfinite(p.grad).all(), (mode, name)
-        assert stats["elbo"] == pytest.approx(-float(loss))
+        assert stats["elbo"] == pytest.approx(-loss.item())
 
 
 def test_windows_of_the_wrong_shape_are_refused():
@@ -191,3 +191,31 @@ def test_model_meta_is_validated():
     with pytest.raises(SchemaError, match="out of range"):
         ModelMeta("x", n_x=3, root_motion_index=[0, 1, 5])
     assert np.array_equal(ModelMeta("x", n_x=3).root_motion_index, [0, 1, 2])
+
+
+def test_fitting_a_model_on_windows_of_another_feature_set_is_refused():
+    from dishctl.latent.config import FitLatentConfig
+    from dishctl.latent.rollouts import WindowSet
+    from dishctl.latent.train import fit
+
+    other = ModelMeta("vel90", n_x=7, n_a=5)
+    ws = WindowSet.from_arrays(np.zeros((4, 10, 7)), np.zeros((4, 9, 1)), np.zeros((4, 9, 5)), np.arange(4), other)
+    model = DishModel(APIAEConfig(), META)
+    with pytest.raises(DataError, match="feature set 'vel90'.*built for 'test'"):
+        fit(ws, ws, FitLatentConfig(epochs=1, num_threads=1), model=model)
+
+
+def test_sharded_step_accumulates_the_whole_batch_gradient():
+    from dishctl.latent.train import ShardedStep
+
+    model = SHSModel(BaselineConfig(), META, seed=0)  # deterministic loss: shards must add up exactly
+    batch = Batch(torch.randn(6, 5, 7, generator=_gen(1)), torch.randn(6, 4, 1, generator=_gen(2)), torch.zeros(6, 4, 5))
+    loss1, _ = ShardedStep(1)(model, batch, _gen(3))
+    g1 = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    step = ShardedStep(2)
+    loss2, _ = step(model, batch, _gen(3))
+    step.close()
+    assert loss2 == pytest.approx(loss1, rel=1e-5)
+    for a, p in zip(g1, model.parameters()):
+        torch.testing.assert_close(p.grad, a, rtol=1e-4, atol=1e-5)

@@ -397,7 +397,8 @@ def plot_rollouts(model: InternalModel, held: WindowSet, path: str | Path, h_val
                 rng = np.random.default_rng(seed + int(i))
                 a = held.a_mean + 0.5 * held.a_std * rng.standard_normal(held.a_mean.shape)
                 u = np.repeat(a[None].astype(np.float32), steps, 0)
-            states = open_loop(model, held.x[i], u, 1, gen)  # (S+1, 1, n_state)
+            h_hist = np.concatenate([held.h[i], held.h[i][-1:]])  # commands of the observed window
+            states = open_loop(model, held.x[i], u, 1, gen, h_hist=h_hist)  # (S+1, 1, n_state)
             with torch.no_grad():
                 rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
             pose = root_path(rm[:-1], model.dt)

@@ -164,9 +164,10 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     ran in this call, as an interruption would (tests)."""
     if config.iteration >= 2:
         raise NotBuiltError(
-            f"imitate --iter {config.iteration}: commands at iteration >= 2 come from the planner of iteration "
-            f"{config.iteration - 1}'s internal model following the task's reference root path; "
-            "the planner (dishctl.planning) is not built yet")
+            f"imitate --iter {config.iteration}: at iteration >= 2 the commands h must come from the planner of "
+            f"iteration {config.iteration - 1}'s internal model following each task's reference root path; "
+            "running that planner inside the sampling workers is not built yet (dishctl.rl.sampler only "
+            "implements iteration 1's h = w^T onehot(t))")
     torch.set_num_threads(config.ppo.learner_threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,20 @@ env:
 
 imitate:
   command_weights: [-1.0, 0.0, 1.0]   # h = w^T t at iteration 1
+  init: deepmimic:humanoid3d_walk     # warm start from DeepMimic's own walk policy
   total_samples: 2000000
+  checkpoint_every: 8
+  seed: 1
+  # DeepMimic's PPO defaults otherwise; these follow what was seen warm-starting the walk policy
+  # (issue 4): DeepMimic's 0.05 exploration noise and SGD step make the gait collapse, so a small
+  # noise, a small Adam step (10x for the new h weights) and 8 critic-only warm-up iterations.
+  # This is exactly what made artifacts/reference/iter-1/imitate.
+  ppo:
+    exploration: {noise_beg: 0.02, noise_end: 0.02, rate_beg: 1.0, rate_end: 0.2}
+    actor_opt: {kind: adam, lr: 5.0e-6, momentum: 0.9, weight_decay: 5.0e-4}
+    h_lr_scale: 10.0
+    critic_warmup_iters: 8
+  sampler: {backend: local, n_workers: 2, envs_per_worker: 2}
 
 fit_latent:
   apiae: {n_z: 3, n_h: 1, dt: 0.1, n_linear: 16, gen_hidden: 128, rnn_hidden: 8}

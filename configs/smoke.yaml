@@ -10,6 +10,7 @@ env:
   episode_seconds: 4
 
 imitate:
+  init: deepmimic:humanoid3d_walk
   total_samples: 1024
   checkpoint_every: 1
   ppo:

@@ -3,7 +3,8 @@ rollouts of an iteration (paper Sec. 3.2, App. "Training internal models").
 
 Reads: <run>/iter-<l>/collect-rollouts (or the artifact given by --rollouts).
 Writes: <run>/iter-<l>/fit-latent-<model>/ with model.pt (tensor-only, `dishctl.latent.io`),
-train_state.pt (resumable optimiser state), curve.csv / curve.png, latent.png, rollouts.png.
+train_state.pt (resumable optimiser state), curve.csv / curve.png, latent.png, rollouts.png and
+MODEL_CARD.md (what the model is, what it was fitted on, how well it does).
 The manifest's inputs link the rollouts; `extra` names the policy the rollouts came from.
 """
 
@@ -50,6 +51,7 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
                             n_starts=fc.plot_rollouts, seed=fc.seed)
         w.metrics.update(res.metrics)
         w.metrics.update(yaw)
+        (w.dir / "MODEL_CARD.md").write_text(_model_card(key.id, roll, ws, fc, res))
         w.extra.update({"rollouts": roll.id, "policy": roll.manifest.get("extra", {}).get("policy"),
                         "feature_set": ws.meta.feature_set, "held_out_episodes": sorted(set(held.episode.tolist()))})
     m = res.metrics
@@ -59,3 +61,30 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     if "held_elbo" in m:
         lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window (first pass {m['held_elbo_first_pass']:.2f})")
     return StageResult(w.artifact, summary={"lines": lines})
+
+
+def _model_card(aid: str, roll: Any, ws: Any, fc: Any, res: Any) -> str:
+    m = res.metrics
+    lines = [
+        f"# internal model: {aid}",
+        "",
+        f"Kind `{fc.model}` ({'APIAE latent SDE, n_z = %d' % fc.apiae.n_z if fc.model == 'dish' else 'ablation baseline'}), "
+        f"fitted by `dishctl fit-latent --model {fc.model}` on the rollouts `{roll.id}` "
+        f"(policy: {roll.manifest.get('extra', {}).get('policy')}).",
+        "",
+        f"- data: feature set `{ws.meta.feature_set}` (n_x = {ws.meta.n_x}), {m['train_windows']} training / "
+        f"{m['held_windows']} held-out windows of K = {ws.K} steps at dt = {ws.dt} s (held-out = whole episodes)",
+        f"- training: {m['epochs']} epochs (stopped by {m['stopped']}), batch {fc.batch_size}, Adam lr {fc.lr}, "
+        f"median {m['windows_per_s_median']:.0f} windows/s",
+        f"- held-out reconstruction RMS: {m['held_recon_rms']:.4f} of the feature std ({m['held_recon_rms_raw']:.4f} raw)",
+    ]
+    if "held_elbo" in m:
+        lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window after R = {fc.apiae.R} passes "
+                     f"({m['held_elbo_first_pass']:.2f} after the first)")
+    lines += [
+        "- files: model.pt (tensor-only; `dishctl.latent.io.load_model`), curve.csv/.png (training curve), "
+        "latent.png (held-out latent states coloured by measured yaw rate), rollouts.png (open-loop root paths "
+        "coloured by h), train_state.pt (resume state)",
+        "",
+    ]
+    return "\n".join(lines)

@@ -48,6 +48,8 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     key = ArtifactKey(run=cfg.run, iteration=iteration, stage="imitate")
     inputs = []
     init_path = None
+    if init is None:
+        init = ic.init
     if init is not None and not init.startswith(DEEPMIMIC_PREFIX):
         art = store.get(init, stage="imitate")
         inputs.append(art)

@@ -41,7 +41,7 @@ def test_collect_then_fit_writes_linked_artifacts(run_cfg):
     assert fa.id == "t/iter-1/fit-latent-dish"
     assert [i["id"] for i in fa.manifest["inputs"]] == [art.id]
     assert fa.manifest["extra"]["rollouts"] == art.id and fa.manifest["extra"]["feature_set"] == "vel90"
-    for name in ("model.pt", "curve.csv", "curve.png", "latent.png", "rollouts.png", "train_state.pt"):
+    for name in ("model.pt", "curve.csv", "curve.png", "latent.png", "rollouts.png", "train_state.pt", "MODEL_CARD.md"):
         assert name in fa.manifest["files"], name
     assert "held_elbo" in fa.metrics and "held_recon_rms" in fa.metrics and fa.metrics["epochs"] == 2
     model = load_model(fa.file("model.pt"), expect_kind="dish")

@@ -69,3 +69,21 @@ def test_checkpoint_loads_weights_only_and_policy_acts(tmp_path):
     s = np.zeros(8)
     a_left, a_right = pol.act(s, np.array([-1.0])), pol.act(s, np.array([1.0]))
     assert a_left.shape == (4,) and not np.allclose(a_left, a_right)
+
+
+@pytest.mark.slow
+def test_resume_is_exact_on_the_humanoid(tmp_path):
+    """The same check on the physics humanoid, warm-started from DeepMimic's walk (about a minute)."""
+    pytest.importorskip("dishctl.sim.env")
+    cfg = toy_config(env_kind="humanoid", total_samples=4 * 512, checkpoint_every=2,
+                     network={"actor_hidden": [1024, 512], "critic_hidden": [1024, 512]},
+                     ppo={"batch_size": 512, "minibatch_size": 256, "critic_warmup_iters": 1,
+                          "actor_opt": {"kind": "adam", "lr": 5e-6, "weight_decay": 5e-4},
+                          "critic_opt": {"kind": "sgd", "lr": 0.01, "momentum": 0.9, "weight_decay": 0.0},
+                          "exploration": {"noise_beg": 0.02, "noise_end": 0.02}},
+                     sampler={"backend": "inline", "n_workers": 1, "envs_per_worker": 2})
+    init = "deepmimic:humanoid3d_walk"
+    full = train(cfg, tmp_path / "full", init=init)
+    train(cfg, tmp_path / "part", init=init, stop_after_iterations=2)
+    resumed = train(cfg, tmp_path / "part", init=init, resume=True)
+    assert _same(_curve(read_log(full.log)), _curve(read_log(resumed.log)))

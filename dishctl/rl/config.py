@@ -149,6 +149,9 @@ class ImitateConfig(StrictModel):
     checkpoint_every: int = Field(10, gt=0, description="iterations between checkpoints")
     keep_checkpoints: int = Field(3, ge=1, description="numbered checkpoints kept besides latest.pt")
     seed: int = Field(0, description="the run's one seed")
+    init: Optional[str] = Field(
+        None, description="warm start when --init is not given: 'deepmimic:<name>' or an imitate artifact id"
+    )
     env_kind: Literal["humanoid", "toy"] = Field("humanoid", description="'humanoid' (dishctl.sim) or 'toy'")
     toy: ToyEnvConfig = Field(default_factory=ToyEnvConfig, description="toy env settings (env_kind='toy')")
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="network sizes")

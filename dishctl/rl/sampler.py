@@ -106,14 +106,24 @@ class RolloutWorker:
         self.ep_return = np.zeros(n_envs)
         self.ep_len = np.zeros(n_envs, dtype=np.int64)
         self.reseed_key: int | None = None
+        self._used = False  # envs stepped or reset since they were built
 
     def ping(self) -> int:
         return os.getpid()
 
     def reseed(self, key: int) -> None:
-        """New generator from (seed, key, worker, restart) and fresh episodes in every env."""
+        """New generator from (seed, key, worker, restart) and fresh episodes in freshly built envs.
+
+        The envs are rebuilt, not just reset: a physics engine keeps state across resets (Bullet's
+        contact cache warm-starts its solver), so only a new env makes the episodes after a
+        checkpoint a function of the seed alone."""
         self.reseed_key = key
         self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, key + 1, self.worker_index, self.restart]))
+        if self._used:
+            for env in self.envs:
+                env.close()
+            self.envs = [make_env(self.env_spec) for _ in range(self.n_envs)]
+        self._used = True
         for e in range(self.n_envs):
             self._reset_env(e)
 

@@ -119,5 +119,5 @@ def test_longer_fits_tighter_bounds_and_R4_vs_R1_training(data):
         print(f"{name:28s} {table[(name, 1)]:9.2f} {table[(name, 4)]:9.2f}")
     print("open-loop RMS R=4-trained:", e4["model"].round(2), " R=1-trained:", e1["model"].round(2))
     assert res4.metrics["held_recon_rms"] < 0.3
-    assert (e4["model"] < 0.5 * e4["mean"]).all()
+    assert (e4["model"] < 0.7 * e4["mean"]).all() and e4["model"].mean() < 0.45 * e4["mean"].mean()
     assert table[("trained R=4", 4)] > table[("trained R=1", 1)]

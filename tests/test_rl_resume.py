@@ -87,3 +87,15 @@ def test_resume_is_exact_on_the_humanoid(tmp_path):
     train(cfg, tmp_path / "part", init=init, stop_after_iterations=2)
     resumed = train(cfg, tmp_path / "part", init=init, resume=True)
     assert _same(_curve(read_log(full.log)), _curve(read_log(resumed.log)))
+
+
+def test_resume_accepts_checkpoint_from_before_a_config_field_was_added(tmp_path):
+    import json
+
+    res = train(toy_config(total_samples=1024), tmp_path / "old")
+    d = torch.load(res.checkpoint, weights_only=True)
+    cfg = json.loads(d["config"])
+    del cfg["init"]  # as written by a version without ImitateConfig.init
+    d["config"] = json.dumps(cfg)
+    torch.save(d, res.checkpoint)
+    assert train(toy_config(total_samples=2048), tmp_path / "old", resume=True).iteration == 2

@@ -181,13 +181,18 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     state = None
     if resume and latest.is_file():
         state = ckpt.load_checkpoint(latest)
-        if state["config"] != _config_json(config):
-            old = json.loads(state["config"])
-            new = json.loads(_config_json(config))
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            if diff != ["total_samples"]:
-                raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "
-                                  "(only total_samples may change when resuming)")
+        # compare as configs (fields added to ImitateConfig since the checkpoint take their defaults);
+        # only how long to train and where the (already applied) warm start came from may differ
+        free = {"total_samples", "init"}
+        try:
+            old = ImitateConfig.model_validate(json.loads(state["config"])).model_dump(exclude=free)
+        except ValueError as exc:
+            raise ConfigError(f"resume {latest}: the checkpoint's config no longer validates ({exc})") from None
+        new = config.model_dump(exclude=free)
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        if diff:
+            raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "
+                              "(only total_samples may change when resuming)")
         facts: EnvFacts = ckpt.facts_from_dict(state["facts"])
     else:
         facts = env_facts(spec)

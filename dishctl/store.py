@@ -149,7 +149,12 @@ class StageWriter:
 
     def __enter__(self) -> "StageWriter":
         if (self.final / MANIFEST).is_file() and not self.force:
-            raise ArtifactError(f"artifact {self.key.id} already exists; pass --force to overwrite it")
+            # A finished artifact made from this very config and these inputs is never redone
+            # without --force; a stale one (config or inputs changed) is rebuilt and replaced,
+            # as `dvc repro` does, so a changed field makes the stage run again.
+            if self.store.up_to_date(self.key, self.config, self.inputs) is not None:
+                raise ArtifactError(f"artifact {self.key.id} already exists and is up to date; pass --force to redo it")
+            self.extra["replaced_config_hash"] = self.store.find(self.key).manifest.get("config_hash")
         self.dir.mkdir(parents=True, exist_ok=True)
         marker = self.dir / ".config_hash"
         h = config_hash({"config": self.config, "inputs": [a.digest for a in self.inputs]})

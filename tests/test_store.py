@@ -36,11 +36,14 @@ def test_write_then_up_to_date_and_config_change(tmp_path):
     assert m["files"]["payload.bin"]["bytes"] == 3
     assert store.up_to_date(key, {"a": 1}, []) is not None
     assert store.up_to_date(key, {"a": 2}, []) is None  # a changed field makes it run again
-    with pytest.raises(ArtifactError, match="--force"):
-        _write(store, key, {"a": 2})
-    art2 = _write(store, key, {"a": 2}, force=True, payload=b"new")
+    with pytest.raises(ArtifactError, match="up to date; pass --force"):
+        _write(store, key, {"a": 1})  # the same config and inputs are never redone silently
+    art2 = _write(store, key, {"a": 2}, payload=b"new")  # a stale artifact is rebuilt and replaced
     assert (art2.path / "payload.bin").read_bytes() == b"new"
+    assert art2.manifest["extra"]["replaced_config_hash"] == art.manifest["config_hash"]
     assert store.up_to_date(key, {"a": 2}, []) is not None
+    art3 = _write(store, key, {"a": 2}, force=True, payload=b"forced")
+    assert (art3.path / "payload.bin").read_bytes() == b"forced"
 
 
 def test_inputs_change_invalidates(tmp_path):

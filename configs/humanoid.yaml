@@ -36,12 +36,15 @@ fit_latent:
   epochs: 3000
   lr: 0.001
 
+# u_bound: the planner never commands h outside the range the rollouts covered (collect.commands
+# .h_max = 1.5): without it, it drove the reference policy to |h| >> 1 and the humanoid fell.
 evaluate:
-  planner: {n_particles: 1024, horizon: 50}
+  models: [dish, shs, sas, zaz]
+  planner: {n_particles: 1024, horizon: 50, u_bound: 1.5}
   controller: {replan_hz: 1.0}
 
 navigate:
-  planner: {n_particles: 1024, horizon: 50}
+  planner: {n_particles: 1024, horizon: 50, u_bound: 1.5}
   controller: {replan_hz: 4.0}
 
 pipeline:

@@ -294,13 +294,21 @@ class DishModel(InternalModel):
         """z' = z + (A z + b) dt + sigma (h dt + sqrt(dt) noise): state (N, n_z), u = h (N, n_h),
         noise (N, n_h) standard normal (the dw of the SDE divided by sqrt(dt)) or None."""
         v = u if noise is None else u + noise / math.sqrt(self.dt)
-        return state + self.dt * self.dyn(state, v)
+        return self.dyn.euler(state, v, self.dt)  # fused z + dt f(z, v): ~3x the unfused planner step
 
     def root_motion(self, state: Tensor) -> Tensor:
-        """(N, n_z) -> (N, 3) (v_fwd, v_left, yaw_rate), decoding only the 3 root-motion outputs."""
+        """(N, n_z) -> (N, 3) (v_fwd, v_left, yaw_rate), decoding only the 3 root-motion outputs.
+
+        The planner calls this N x K_plan times a plan, so the 3 decoder rows, the feature
+        de-normalisation and the signs are folded into one (3, 128) map applied to the transposed
+        hidden layer (128, N): two GEMMs, no per-feature work.
+        """
         idx = self.rm_index
-        xn = self.gen.mean(state, idx)
-        return (xn * self.x_std[idx] + self.x_mean[idx]) * self.rm_sign
+        scale = self.x_std[idx] * self.rm_sign  # (3,)
+        hid = torch.addmm(self.gen.l1.bias[:, None], self.gen.l1.weight, state.reshape(-1, state.shape[-1]).t()).tanh()
+        w2 = self.gen.l2.weight[idx] * scale[:, None]  # (3, 128)
+        b2 = self.gen.l2.bias[idx] * scale + self.x_mean[idx] * self.rm_sign  # (3,)
+        return torch.addmm(b2[:, None], w2, hid).t().reshape(*state.shape[:-1], 3)
 
     def decode(self, state: Tensor) -> Tensor:
         """(N, n_z) -> (N, n_x) raw feature means."""

@@ -11,6 +11,7 @@ Result: artifacts/reference/iter-1/imitate/ (id 'reference/iter-1/imitate'), usa
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import shutil
@@ -31,6 +32,7 @@ def main() -> None:
     ap.add_argument("--root", default="artifacts")
     ap.add_argument("--run", default="reference")
     ap.add_argument("--card-extra", default=None, help="markdown file appended to the model card")
+    ap.add_argument("--init", default=None, help="warm start of the run, when the checkpoint does not record it")
     args = ap.parse_args()
     src = Path(args.src)
     d = load_checkpoint(src / "latest.pt")
@@ -39,19 +41,21 @@ def main() -> None:
     store = ArtifactStore(args.root)
     key = ArtifactKey(run=args.run, iteration=int(cfg["iteration"]), stage="imitate")
     stage_cfg = {"imitate": {k: v for k, v in cfg.items() if k != "total_samples"},
-                 "env": json.loads(d["env"]["config"]), "init": json.loads(d["init"]).get("init")}
+                 "env": json.loads(d["env"]["config"]), "init": json.loads(d["init"]).get("init") or args.init}
     # windowed curve for the card: means over blocks of iterations
     n_t = int(d["n_tasks"])
     block = max(1, len(rows) // 12)
-    lines = ["| samples | wall [min] | " + " | ".join(f"reward/step t{t}" for t in range(n_t)) + " | "
+    lines = ["| samples | wall [min] | " + " | ".join(f"return t{t}" for t in range(n_t)) + " | "
+             + " | ".join(f"reward/step t{t}" for t in range(n_t)) + " | "
              + " | ".join(f"ep. length [s] t{t}" for t in range(n_t)) + " |",
-             "|---" * (2 + 2 * n_t) + "|"]
+             "|---" * (2 + 3 * n_t) + "|"]
     for i in range(0, len(rows), block):
         b = rows[i:i + block]
         def m(k):
             v = [r[k] for r in b if not math.isnan(r[k])]
             return sum(v) / len(v) if v else float("nan")
         lines.append(f"| {int(b[-1]['samples'])} | {b[-1]['wall_s'] / 60:.1f} | "
+                     + " | ".join(f"{m(f'return_t{t}'):.1f}" for t in range(n_t)) + " | "
                      + " | ".join(_fmt(m(f"reward_per_step_t{t}")) for t in range(n_t)) + " | "
                      + " | ".join(_fmt(m(f"ep_len_s_t{t}")) for t in range(n_t)) + " |")
     card = [
@@ -78,7 +82,11 @@ def main() -> None:
         card += [Path(args.card_extra).read_text()]
     with store.writer(key, stage_cfg, [], seed=int(cfg["seed"]), force=True) as w:
         shutil.copy2(src / "latest.pt", w.dir / "latest.pt")
-        shutil.copy2(src / "train_log.csv", w.dir / "train_log.csv")
+        with open(src / "train_log.csv", newline="") as fi, open(w.dir / "train_log.csv", "w", newline="") as fo:
+            rd = csv.DictReader(fi)  # only the rows the checkpoint has seen
+            wr = csv.DictWriter(fo, fieldnames=rd.fieldnames)
+            wr.writeheader()
+            wr.writerows(r for r in rd if int(float(r["iteration"])) <= int(d["iteration"]))
         (w.dir / "MODEL_CARD.md").write_text("\n".join(card) + "\n")
         last = rows[-1]
         w.metrics.update(samples=int(d["samples"]), iterations=int(d["iteration"]), wall_s=round(float(d["wall_s"]), 1),

@@ -203,6 +203,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
         learner.load_state_dict(state["learner"])
         iteration, samples, wall_s = int(state["iteration"]), int(state["samples"]), float(state["wall_s"])
         restarts = int(state.get("restarts", 0))
+        init_info = json.loads(state.get("init", "{}"))  # keep saying where the run was warm-started from
         rows = _read_log(log_path, iteration)
     else:
         if init is not None:

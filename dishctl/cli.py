@@ -5,7 +5,6 @@ Every user mistake (a `DishError`) becomes one red line and a non-zero exit, nev
 
 from __future__ import annotations
 
-import importlib
 import json
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from dishctl.errors import DishError, NotBuiltError
+from dishctl.errors import DishError
 
 app = typer.Typer(
     add_completion=False,
@@ -106,12 +105,9 @@ class RichProgress:
 
 
 def _stage_module(name: str):
-    try:
-        return importlib.import_module(f"stages.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("stages"):
-            raise NotBuiltError(f"stage {name!r} is not built yet") from None
-        raise
+    from stages._common import load_stage
+
+    return load_stage(name)
 
 
 def _print_result(command: str, res: Any) -> None:

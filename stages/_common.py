@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any, Callable, Protocol
+
+from dishctl.errors import NotBuiltError
 
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore
 
@@ -37,3 +41,13 @@ def reuse_or_none(store: ArtifactStore, key: ArtifactKey, stage_cfg: Any, inputs
 
 
 ProgressFn = Callable[..., None]
+
+
+def load_stage(name: str) -> ModuleType:
+    """The module `stages.<name>`; a stage that does not exist yet is a `NotBuiltError`."""
+    try:
+        return importlib.import_module(f"stages.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("stages"):
+            raise NotBuiltError(f"stage {name!r} is not built yet") from None
+        raise

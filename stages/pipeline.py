@@ -10,20 +10,9 @@ built yet stops the pipeline with its own message and a non-zero exit.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any, Callable
 
-from dishctl.errors import NotBuiltError
-from stages._common import StageResult, no_progress
-
-
-def _stage(name: str):
-    try:
-        return importlib.import_module(f"stages.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("stages"):
-            raise NotBuiltError(f"pipeline stopped: stage {name!r} is not built yet") from None
-        raise
+from stages._common import StageResult, load_stage, no_progress
 
 
 def planned_steps(cfg: Any) -> list[tuple[str, str, int, dict[str, Any]]]:
@@ -49,7 +38,7 @@ def run_pipeline(cfg: Any, store: Any, *, force: bool = False, progress=no_progr
     for label, module, l, opts in planned_steps(cfg):
         if on_start:
             on_start(label)
-        res = _stage(module).run(cfg, store, iteration=l, force=force, progress=progress, **opts)
+        res = load_stage(module).run(cfg, store, iteration=l, force=force, progress=progress, **opts)
         results.append(res)
         if on_stage:
             on_stage(label, res)

@@ -38,7 +38,7 @@ from torch import Tensor
 from dishctl.errors import DataError, SchemaError
 from dishctl.latent.base import InternalModel
 from dishctl.latent.config import APIAEConfig
-from dishctl.latent.io import ModelMeta, read_payload, save_model
+from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import BackwardRNN, GaussianDecoder, LocallyLinear
 
 
@@ -324,11 +324,7 @@ class DishModel(InternalModel):
     @classmethod
     def from_payload(cls, payload: dict[str, Any], source: str = "") -> "DishModel":
         model = cls(APIAEConfig(**payload["config"]), payload["meta"])
-        try:
-            model.load_state_dict(payload["state"])
-        except RuntimeError as exc:
-            raise SchemaError(f"{source}: model weights do not match its config ({str(exc).splitlines()[0]})") from None
-        return model
+        return load_weights(model, payload["state"], source)
 
     @classmethod
     def load(cls, path: str | Path) -> "DishModel":

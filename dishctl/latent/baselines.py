@@ -22,10 +22,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from dishctl.errors import DataError, SchemaError
+from dishctl.errors import DataError
 from dishctl.latent.base import InternalModel
 from dishctl.latent.config import BaselineConfig
-from dishctl.latent.io import ModelMeta, read_payload, save_model
+from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import GaussianDecoder, LocallyLinear, init_linear_
 
 
@@ -72,11 +72,7 @@ class _NormalisedModel(InternalModel):
     def from_payload(cls, payload: dict[str, Any], source: str = "") -> "_NormalisedModel":
         c = payload["config"]
         model = cls(BaselineConfig(**c["baseline"]), payload["meta"], dt=c["dt"])
-        try:
-            model.load_state_dict(payload["state"])
-        except RuntimeError as exc:
-            raise SchemaError(f"{source}: model weights do not match its config ({str(exc).splitlines()[0]})") from None
-        return model
+        return load_weights(model, payload["state"], source)
 
     @classmethod
     def load(cls, path: str | Path) -> "_NormalisedModel":

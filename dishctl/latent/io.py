@@ -73,6 +73,15 @@ def save_model(model: "InternalModel", path: str | Path) -> None:
     tmp.replace(path)
 
 
+def load_weights(model: "InternalModel", state: dict[str, Any], source: str = "") -> "InternalModel":
+    """Load a payload's state dict; weights that do not fit the model's config are a `SchemaError`."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise SchemaError(f"{source}: model weights do not match its config ({str(exc).splitlines()[0]})") from None
+    return model
+
+
 def read_payload(path: str | Path, expect_kind: str | None = None) -> dict[str, Any]:
     """Read and check a model file; returns the payload with config and meta decoded."""
     path = Path(path)

@@ -54,8 +54,8 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
         art = store.get(init, stage="imitate")
         inputs.append(art)
         init_path = art.file("latest.pt")
-    # total_samples is left out of the identity: asking for more samples continues the same run
-    stage_cfg = {"imitate": ic.model_dump(mode="json", exclude={"total_samples"}),
+    # total_samples and max_wall_s are left out of the identity: asking for more continues the same run
+    stage_cfg = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
                  "env": env_cfg.model_dump(mode="json") if env_cfg is not None else None, "init": init}
     done = store.up_to_date(key, stage_cfg, inputs) if not force else None
     if done is not None and int(done.metrics.get("samples", 0)) >= ic.total_samples:

@@ -80,6 +80,14 @@ class PPOConfig(StrictModel):
         gt=0,
         description="step-size multiplier for the actor's first-layer weights on h (new weights when warm-started)",
     )
+    desired_kl: Optional[float] = Field(
+        None,
+        gt=0,
+        description="KL-adaptive actor step (rsl_rl): after each minibatch the actor step is /1.5 when KL(pi_old||pi) > 2x this, x1.5 below 0.5x; None: fixed step",
+    )
+    actor_lr_bounds: list[float] = Field(
+        [1e-7, 1e-3], min_length=2, max_length=2, description="[min, max] of the adaptive actor step"
+    )
     critic_warmup_iters: int = Field(
         0, ge=0, description="iterations at the start that update only the critics (use ~8 when warm-starting)"
     )
@@ -137,6 +145,23 @@ class ToyEnvConfig(StrictModel):
     step_delay_s: float = Field(0.0, ge=0, description="sleep per step, to mimic a slow simulator (sampler tests)")
 
 
+class CommandScheduleConfig(StrictModel):
+    """When the task (and so h = w^T onehot(t)) changes inside a training episode. The planner
+    changes h every 0.25-1 s at test time, so the policy must learn to survive switches."""
+
+    switch_every_s: Optional[list[float]] = Field(
+        None,
+        description="[a, b]: switch to another task every U(a, b) seconds inside an episode; None: h is fixed per episode",
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> "CommandScheduleConfig":
+        r = self.switch_every_s
+        if r is not None and (len(r) != 2 or not (0 < r[0] <= r[1] < float("inf"))):
+            raise ValueError(f"commands.switch_every_s must be [a, b] with 0 < a <= b < inf, got {r}")
+        return self
+
+
 class ImitateConfig(StrictModel):
     """The `dishctl imitate` stage: multi-task PPO of pi(a|s,h) on the imitation tasks."""
 
@@ -147,11 +172,27 @@ class ImitateConfig(StrictModel):
     tasks: Optional[list[int]] = Field(None, description="task ids trained; None: all of command_weights")
     total_samples: int = Field(2_000_000, gt=0, description="stop after this many samples")
     checkpoint_every: int = Field(10, gt=0, description="iterations between checkpoints")
+    max_wall_s: Optional[float] = Field(
+        None, gt=0, description="stop (checkpointed, resumable) once this call has trained this long [s]; time boxes"
+    )
     keep_checkpoints: int = Field(3, ge=1, description="numbered checkpoints kept besides latest.pt")
     seed: int = Field(0, description="the run's one seed")
     init: Optional[str] = Field(
         None, description="warm start when --init is not given: 'deepmimic:<name>' or an imitate artifact id"
     )
+    commands: CommandScheduleConfig = Field(
+        default_factory=CommandScheduleConfig, description="when the task / command changes inside an episode"
+    )
+    root_rot_fail_deg: Optional[float] = Field(
+        None,
+        gt=0,
+        le=180,
+        description="training only: env.root_rot_fail_deg while sampling (DeepMimic --enable_root_rot_fail: 90); None: the env's own",
+    )
+    eval_every: int = Field(
+        0, ge=0, description="iterations between in-loop evaluations (mean action, h = w_t, from phase 0); 0: none"
+    )
+    eval_seconds: float = Field(8.0, gt=0, description="length of each in-loop evaluation episode [s]")
     env_kind: Literal["humanoid", "toy"] = Field("humanoid", description="'humanoid' (dishctl.sim) or 'toy'")
     toy: ToyEnvConfig = Field(default_factory=ToyEnvConfig, description="toy env settings (env_kind='toy')")
     network: NetworkConfig = Field(default_factory=NetworkConfig, description="network sizes")

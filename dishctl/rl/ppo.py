@@ -9,6 +9,9 @@ Targets: TD(lambda) returns, G_k = r_k + gamma ((1 - lambda) V(s_{k+1}) + lambda
 with V(s_end) = fail_value after a fall, V(final state) after a time-limit truncation and
 V(s_last) at the segment's end (bootstrap). Each sample is valued by the critic of its own task.
 Advantage A = G - V, normalised over the exploratory samples and clipped to +-norm_adv_clip.
+With `desired_kl` the actor's step adapts after every minibatch (rsl_rl's schedule): the exact
+KL(pi_old || pi) = |mu - mu_old|^2 / (2 noise^2) of the fixed-std Gaussians is compared with the
+target, and the step is divided by 1.5 above twice the target, multiplied by 1.5 below half of it.
 Losses: critic 0.5 mean (norm(G) - V_norm(s))^2; actor -mean(min(A rho, A clip(rho, 1-eps, 1+eps)))
 + the bound penalty 0.5 mean sum (violation of the normalised action bounds)^2 + weight decay.
 """
@@ -192,6 +195,11 @@ class PPOLearner:
         adv_n = np.clip((adv - adv_mean) / (adv_std + 1e-5), -cfg.norm_adv_clip, cfg.norm_adv_clip)
         adv_t = self._t(adv_n)
 
+        mu_old = None
+        if cfg.desired_kl is not None and train_actor and n_exp > 0:
+            with torch.no_grad():
+                mu_old = self.actor(s_n, h)  # the policy the batch was sampled with
+
         a_lo = self.a_norm.normalize(self._t(self.facts.a_min, torch.float64)).float()
         a_hi = self.a_norm.normalize(self._t(self.facts.a_max, torch.float64)).float()
         a_lo = torch.where(torch.isfinite(a_lo), a_lo, torch.full_like(a_lo, -1e30))
@@ -228,6 +236,10 @@ class PPOLearner:
                 bound = 0.5 * viol.sum(-1).mean()
                 a_loss = pg + cfg.action_bound_weight * bound
                 a_loss = a_loss + self._weight_decay(self.actor.weight_params(), cfg.actor_opt.weight_decay)
+                if mu_old is not None:
+                    with torch.no_grad():
+                        kl = float(((mu.detach() - mu_old[ai]) ** 2).sum(-1).mean()) / (2 * noise**2)
+                    self._adapt_actor_lr(kl)
                 self.actor_opt.zero_grad(set_to_none=True)
                 a_loss.backward()
                 self.actor_opt.step()
@@ -242,6 +254,7 @@ class PPOLearner:
         stats["critic_loss"] /= n_c
         for k in ("actor_loss", "clip_frac", "approx_kl", "bound_loss"):
             stats[k] = stats[k] / n_actor_steps if n_actor_steps else float("nan")
+        stats["actor_lr"] = self.actor_lr
         stats.update(adv_mean=adv_mean, adv_std=adv_std, n_exp=float(n_exp), actor_trained=float(n_actor_steps > 0),
                      value_mean=float(v.mean()), target_mean=float(G.mean()))
         # DeepMimic updates the state normaliser after the step, from the batch's states, until
@@ -249,6 +262,24 @@ class PPOLearner:
         if float(self.s_norm.count) < cfg.normalizer_samples:
             self.s_norm.update(b.s.reshape(N * T, -1))
         return stats
+
+    @property
+    def actor_lr(self) -> float:
+        """The actor's current step (of the non-h weights)."""
+        return float(self.actor_opt.param_groups[0]["lr"])
+
+    def _adapt_actor_lr(self, kl: float) -> None:
+        target = self.cfg.desired_kl
+        lo, hi = self.cfg.actor_lr_bounds
+        lr = self.actor_lr
+        if kl > 2.0 * target:
+            lr = max(lo, lr / 1.5)
+        elif kl < 0.5 * target:
+            lr = min(hi, lr * 1.5)
+        else:
+            return
+        self.actor_opt.param_groups[0]["lr"] = lr
+        self.actor_opt.param_groups[1]["lr"] = lr * self.cfg.h_lr_scale
 
     # ---- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -5,6 +5,11 @@ the actor and state normaliser (broadcast before each `sample`), and returns a w
 segment of `n_steps` steps per environment. Policy inference runs in the worker, batched over its
 environments, with numpy single-threaded (no torch in the hot loop).
 
+Commands inside an episode: with `switch_every_s = (a, b)` the worker switches each environment
+to another task (uniformly among the others) every U(a, b) seconds (`env.switch_task`: same
+phase, reference re-placed on the character) and h follows, h = w^T onehot(t); the draws come
+from the worker's generator, so they are reproducible like everything else.
+
 Exploration is DeepMimic's: per step, with probability `rate`, a_norm = mu + noise * eps with
 eps ~ N(0, I); otherwise a_norm = mu (and the step is excluded from the actor's gradient).
 
@@ -90,8 +95,10 @@ class RolloutWorker:
     """Environments plus a numpy policy copy; `sample(params, n_steps) -> Segment`."""
 
     def __init__(self, env_spec: EnvSpec, n_envs: int, worker_index: int, seed: int,
-                 command_weights: list[float], tasks: list[int], restart: int = 0):
+                 command_weights: list[float], tasks: list[int], restart: int = 0,
+                 switch_every_s: tuple[float, float] | None = None):
         self.env_spec = env_spec
+        self.switch_every_s = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
         self.n_envs = n_envs
         self.worker_index = worker_index
         self.seed = seed
@@ -105,6 +112,8 @@ class RolloutWorker:
         self.h = np.zeros((n_envs, 1))
         self.ep_return = np.zeros(n_envs)
         self.ep_len = np.zeros(n_envs, dtype=np.int64)
+        self.next_switch = np.full(n_envs, np.iinfo(np.int64).max, dtype=np.int64)  # ep_len of the next switch
+        self.switches = 0
         self.reseed_key: int | None = None
         self._used = False  # envs stepped or reset since they were built
 
@@ -134,6 +143,24 @@ class RolloutWorker:
         self.obs[e] = np.asarray(obs, dtype=np.float64)
         self.task[e], self.h[e] = t, h
         self.ep_return[e], self.ep_len[e] = 0.0, 0
+        self._draw_switch(e)
+
+    def _draw_switch(self, e: int) -> None:
+        if self.switch_every_s is None or len(self.tasks) < 2:
+            return
+        a, b = self.switch_every_s
+        steps = max(1, int(round(self.rng.uniform(a, b) / self.envs[e].dt)))
+        self.next_switch[e] = self.ep_len[e] + steps
+
+    def _switch(self, e: int) -> None:
+        """Another task for env e inside its episode (h = w^T onehot(t'))."""
+        others = [t for t in self.tasks if t != int(self.task[e])]
+        t = int(others[int(self.rng.integers(len(others)))])
+        h = np.array([self.w[t]])
+        self.envs[e].switch_task(t, h)
+        self.task[e], self.h[e] = t, h
+        self.switches += 1
+        self._draw_switch(e)
 
     def sample(self, params: dict[str, Any], n_steps: int) -> Segment:
         t_start = time.perf_counter()
@@ -162,6 +189,8 @@ class RolloutWorker:
         t_env = t_pol = 0.0
         for k in range(T):
             tp = time.perf_counter()
+            for e in np.flatnonzero(self.ep_len >= self.next_switch):
+                self._switch(int(e))
             S = np.stack(self.obs)  # (E, n_s)
             x = (S - s_mean) / s_std
             if math.isfinite(s_clip):
@@ -216,6 +245,7 @@ class WorkerArgs:
     command_weights: list[float]
     tasks: list[int]
     restart: int = 0
+    switch_every_s: tuple[float, float] | None = None
 
 
 class Sampler:
@@ -522,9 +552,12 @@ class RaySampler(Sampler):
 
 def make_sampler(backend: str, env_spec: EnvSpec, n_workers: int, envs_per_worker: int, seed: int,
                  command_weights: list[float], tasks: list[int], ray_address: str | None = None,
-                 timeout_s: float = 600.0, max_restarts: int = 20) -> Sampler:
+                 timeout_s: float = 600.0, max_restarts: int = 20,
+                 switch_every_s: tuple[float, float] | None = None) -> Sampler:
     """Build the sampler of `backend` ('inline' | 'local' | 'ray') with `n_workers` workers."""
-    args = [WorkerArgs(env_spec, envs_per_worker, i, seed, list(command_weights), list(tasks)) for i in range(n_workers)]
+    sw = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
+    args = [WorkerArgs(env_spec, envs_per_worker, i, seed, list(command_weights), list(tasks), switch_every_s=sw)
+            for i in range(n_workers)]
     if backend == "inline":
         return InlineSampler(args)
     if backend == "local":

@@ -75,6 +75,12 @@ class CommandToyEnv:
     def set_command(self, h) -> None:
         self.h = np.asarray(h, dtype=np.float64).reshape(-1)
 
+    def switch_task(self, task: int, h=None) -> None:
+        """Change the task inside an episode (the phase carries on), as HumanoidImitationEnv."""
+        self.task = int(task)
+        if h is not None:
+            self.set_command(h)
+
     def _info(self, fell: bool) -> dict:
         return {
             "task": self.task,

@@ -43,10 +43,10 @@ def log_columns(n_tasks: int) -> list[str]:
     per_task = []
     for t in range(n_tasks):
         per_task += [f"return_t{t}", f"ep_len_s_t{t}", f"episodes_t{t}", f"fall_frac_t{t}", f"reward_per_step_t{t}",
-                     f"samples_t{t}"]
+                     f"samples_t{t}", f"eval_yaw_dps_t{t}", f"eval_speed_t{t}", f"eval_seconds_t{t}"]
     return ["iteration", "samples", *TIMING_COLUMNS, *per_task, "reward_per_step", "episodes",
             "actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std", "value_mean",
-            "target_mean", "exp_noise", "exp_rate", "exp_frac", "actor_trained"]
+            "target_mean", "exp_noise", "exp_rate", "exp_frac", "actor_trained", "actor_lr"]
 
 
 @dataclass
@@ -62,6 +62,7 @@ class TrainResult:
 
 
 def env_spec_of(config: ImitateConfig, env_config: Any = None) -> EnvSpec:
+    """The env the workers build: the run's env, with the training-only root-rotation failure."""
     if config.env_kind == "toy":
         return EnvSpec("toy", config.toy.model_dump())
     if env_config is None:
@@ -69,6 +70,8 @@ def env_spec_of(config: ImitateConfig, env_config: Any = None) -> EnvSpec:
 
         env_config = EnvConfig()
     cfg = env_config.model_dump() if hasattr(env_config, "model_dump") else dict(env_config)
+    if config.root_rot_fail_deg is not None:
+        cfg["root_rot_fail_deg"] = config.root_rot_fail_deg
     return EnvSpec("humanoid", cfg)
 
 
@@ -140,6 +143,58 @@ def _episode_stats(segments: list[Segment], n_tasks: int, dt: float, batch_task:
     return row
 
 
+class _Evaluator:
+    """In-loop evaluation: one mean-action episode per task at h = w_t from phase 0, in the
+    learner's process, in the run's env without the training-only root-rotation failure (the
+    behaviour a user gets): yaw rate [deg/s], speed (path length / time) [m/s], seconds survived."""
+
+    def __init__(self, spec: EnvSpec, config: ImitateConfig):
+        from dishctl.rl.envs import make_env
+
+        cfg = dict(spec.config)
+        if spec.kind == "humanoid":
+            cfg["root_rot_fail_deg"] = None
+        self.env = make_env(EnvSpec(spec.kind, cfg))
+        self.w = list(config.command_weights)
+        self.tasks = config.task_ids()
+        self.seconds = config.eval_seconds
+
+    def __call__(self, learner: PPOLearner) -> dict[str, float]:
+        layers = learner.actor.numpy_layers()
+        s_mean, s_std = learner.s_norm.numpy_mean_std()
+        a_mean, a_std = learner.a_norm.mean.numpy(), learner.a_norm.std.numpy()
+        from dishctl.rl.sampler import numpy_mlp_forward
+
+        out: dict[str, float] = {}
+        for t in self.tasks:
+            h = np.array([self.w[t]])
+            s, info = self.env.reset(seed=0, options={"task": t, "h": h, "phase": 0.0})
+            p0 = np.asarray(info["planar_pose"], dtype=np.float64)
+            prev, yaw, path, k = p0, 0.0, 0.0, 0
+            n = int(round(self.seconds / self.env.dt))
+            for k in range(1, n + 1):
+                xs = (np.asarray(s, np.float64) - s_mean) / s_std
+                if math.isfinite(learner.s_norm.clip):
+                    xs = np.clip(xs, -learner.s_norm.clip, learner.s_norm.clip)
+                x = np.concatenate([xs, h])[None].astype(np.float32)
+                a = numpy_mlp_forward(layers, x)[0].astype(np.float64) * a_std + a_mean
+                s, _, term, trunc, info = self.env.step(a)
+                p = np.asarray(info["planar_pose"], dtype=np.float64)
+                yaw += math.remainder(p[2] - prev[2], 2 * math.pi)
+                path += float(np.hypot(*(p[:2] - prev[:2])))
+                prev = p
+                if term or trunc:
+                    break
+            el = k * self.env.dt
+            out[f"eval_yaw_dps_t{t}"] = math.degrees(yaw / el)
+            out[f"eval_speed_t{t}"] = path / el
+            out[f"eval_seconds_t{t}"] = el
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def _read_log(path: Path, upto_iteration: int) -> list[dict[str, str]]:
     if not path.is_file():
         return []
@@ -183,7 +238,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
         state = ckpt.load_checkpoint(latest)
         # compare as configs (fields added to ImitateConfig since the checkpoint take their defaults);
         # only how long to train and where the (already applied) warm start came from may differ
-        free = {"total_samples", "init"}
+        free = {"total_samples", "init", "max_wall_s"}
         try:
             old = ImitateConfig.model_validate(json.loads(state["config"])).model_dump(exclude=free)
         except ValueError as exc:
@@ -220,7 +275,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     n_workers = sc.resolved_workers() if sc.backend != "inline" else (sc.n_workers or 1)
     sampler = make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
                            config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
-                           max_restarts=sc.max_restarts)
+                           max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s)
     steps = int(math.ceil(config.ppo.batch_size / sampler.n_envs_total))
 
     def save() -> Path:
@@ -238,6 +293,8 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
             old.unlink(missing_ok=True)
         return latest
 
+    evaluator = _Evaluator(spec, config) if config.eval_every and spec.kind == "humanoid" else None
+    call_t0 = time.monotonic()
     ran = 0
     last_row: dict[str, Any] = {}
     try:
@@ -269,13 +326,16 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
                        "bound_loss": stats["bound_loss"], "adv_std": stats["adv_std"],
                        "value_mean": stats["value_mean"], "target_mean": stats["target_mean"],
                        "exp_noise": noise, "exp_rate": rate, "exp_frac": float(batch.exp.mean()),
-                       "actor_trained": stats["actor_trained"]}
+                       "actor_trained": stats["actor_trained"], "actor_lr": stats["actor_lr"]}
+                if evaluator is not None and iteration % config.eval_every == 0:
+                    row.update(evaluator(learner))
                 writer.writerow(row)
                 logf.flush()
                 last_row = row
                 boundary = iteration % config.checkpoint_every == 0
                 finished = samples >= config.total_samples
                 stop = stop_after_iterations is not None and ran >= stop_after_iterations
+                stop = stop or (config.max_wall_s is not None and time.monotonic() - call_t0 >= config.max_wall_s)
                 if boundary or finished or stop:
                     save()
                 if progress is not None:
@@ -288,4 +348,6 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
                     sampler.reseed(iteration)
     finally:
         sampler.close()
+        if evaluator is not None:
+            evaluator.close()
     return TrainResult(out, iteration, samples, wall_s, latest, log_path, last_row, restarts + sampler.restarts)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Optional
 
 from pydantic import Field, model_validator
 
@@ -45,6 +45,20 @@ class EnvConfig(StrictModel):
         description="End-effector error frame for the 'dish' reward: relative to the root in the heading frame (DeepMimic) or world.",
     )
     loop_heading: bool = Field(True, description="Carry the heading change over clip cycles (turning clips keep turning); False: position only, as DeepMimic.")
+    sync_root_pos: bool = Field(
+        True,
+        description="Re-place the reference horizontally on the character at the start of every clip cycle (DeepMimic --sync_char_root_pos, SyncKinCharNewCycle).",
+    )
+    sync_root_rot: bool = Field(
+        False,
+        description="Also turn the reference to the character's heading at every cycle start (DeepMimic --sync_char_root_rot); forgives under-turning, off in the paper profile.",
+    )
+    root_rot_fail_deg: Optional[float] = Field(
+        None,
+        gt=0,
+        le=180,
+        description="End the episode as a fall when the root rotation differs from the reference's by more than this [deg] (DeepMimic --enable_root_rot_fail: 90); None: off.",
+    )
     reference_grid_per_frame: int = Field(40, ge=2, description="FK samples per key-frame segment of the precomputed reference.")
     self_collision: bool = Field(True, description="Self-collision between non-adjacent links (as pybullet's port).")
     solver_iterations: int = Field(10, gt=0, description="Bullet solver iterations (pybullet's port: 10).")

@@ -21,12 +21,23 @@ stable PD (as expensive as a physics step, and unavoidable per physics step for 
 ~1/3 this module's Python (one batched getLinkStates, joint states, contacts, numpy state and
 reward). The reference needs no pybullet call (precomputed FK, kinematics.ReferenceMotion).
 
+Reference placement (DeepMimic's cSceneImitate): the reference is placed on the character at reset
+and, with `sync_root_pos` (DeepMimic's default), re-placed horizontally on it at the start of every
+clip cycle (`SyncKinCharNewCycle`); `sync_root_rot` also turns it to the character's heading. Without
+the sync a character lagging a turning reference drifts away from it and the world-frame root and COM
+terms go to ~0 for good. `root_rot_fail_deg` (DeepMimic `CheckRootRotFail`, 90 deg) ends the episode
+as a fall when the root rotation differs from the reference's by more than that angle, so an
+under-turning policy cannot stay alive. `switch_task(t)` changes the task inside an episode: the new
+task's clip continues at the same phase, re-placed on the character (position, and the heading of the
+old reference, or the character's with sync_root_rot).
+
 reset(seed, options) options (all optional):
     'task': int task id t (default: uniform over tasks), 'h': command (n_h,) (default task_h[t]),
     'phase': start phase in [0, 1) of the clip (default: uniform if random_phase_init else 0),
     'planar_pose': (X, Y, yaw) where to put the root at reset; the reference is moved with it.
 info: 'task', 'h', 'time' (s since reset), 'phase', 'features' (n_x,) float32, 'planar_pose' (3,)
-(X, Y, yaw) of the root link, 'reward_terms' {root, pose, vel, ee, com}, 'fell', 'collision'.
+(X, Y, yaw) of the root link, 'reward_terms' {root, pose, vel, ee, com}, 'fell' (ground contact or
+root-rotation failure), 'root_rot_fail', 'root_rot_err' (rad), 'collision'.
 """
 
 from __future__ import annotations
@@ -48,6 +59,7 @@ from dishctl.sim.features import FEATURE_SETS
 from dishctl.sim.kinematics import (
     ReferenceMotion,
     ee_relative,
+    heading_of,
     link_masses,
     load_humanoid,
     placement_for,
@@ -139,7 +151,11 @@ class HumanoidImitationEnv(gym.Env):
         self._t0 = 0.0
         self._k = 0
         self._placement: CycleTransform | None = None
+        self._cycle = 0
         self._last: dict[str, Any] = {}
+        self._rot_fail_cos = (
+            None if config.root_rot_fail_deg is None else math.cos(0.5 * math.radians(config.root_rot_fail_deg))
+        )
 
     # ------------------------------------------------------------------ scene hooks
     def add_obstacle_bodies(self, body_ids) -> None:
@@ -180,6 +196,58 @@ class HumanoidImitationEnv(gym.Env):
             raise ConfigError(f"command h must have shape ({self.config.n_h},), got {h.shape}")
         self.h = h
 
+    def switch_task(self, task: int, h=None) -> None:
+        """Change the task inside an episode (between steps): the new task's clip continues at the
+        same phase, re-placed on the character at its current position (heading: the old
+        reference's, or the character's with sync_root_rot); h defaults to task_h[task]."""
+        task = int(task)
+        if not 0 <= task < self.config.n_tasks:
+            raise ConfigError(f"task {task} out of range 0..{self.config.n_tasks - 1}")
+        old = self.reference
+        t_old = self.clip_time
+        _, old_orn = old.targets(t_old, self._placement)[:2]
+        old_heading = heading_of(old_orn)
+        new = self.references[task]
+        # same phase, same cycle count in the new clip's time (the walker clips share one cycle)
+        c = math.floor(t_old / old.cycle_time)
+        t_new = (c + old.phase(t_old)) * new.cycle_time
+        self.task = task
+        self._t0 = t_new - self._k * self.dt
+        self._cycle = self._cycle_of(t_new)
+        self.set_command(h if h is not None else self.config.task_h[task])
+        pos, orn = pb.getBasePositionAndOrientation(self.humanoid, physicsClientId=self.client)
+        yaw = heading_of(orn) if self.config.sync_root_rot else old_heading
+        self._placement = None
+        self._place_reference_at(np.asarray(pos), yaw)
+
+    def _cycle_of(self, t: float) -> int:
+        return int(math.floor(t / self.reference.cycle_time + 1e-9))
+
+    def _place_reference_at(self, root_pos: np.ndarray, yaw: float) -> None:
+        """Re-place the reference (at the current clip time) so that its root is horizontally at
+        root_pos with heading yaw."""
+        ref, t = self.reference, self.clip_time
+        r_pos, r_orn = ref.targets(t, self._placement)[:2]
+        dyaw = yaw - heading_of(r_orn)
+        self._place_outer(root_pos, r_pos, dyaw)
+
+    def _place_outer(self, root_pos: np.ndarray, r_pos: np.ndarray, dyaw: float) -> None:
+        """placement <- (x -> R_y(dyaw)(x - r_pos) + root_pos, horizontally) o placement."""
+        from dishctl.sim._quat import quat_about_y, quat_rotate
+
+        a = np.array([r_pos[0], 0.0, r_pos[2]])
+        b = np.array([root_pos[0], 0.0, root_pos[2]])
+        outer = CycleTransform(float(dyaw), b - quat_rotate(quat_about_y(float(dyaw)), a))
+        self._placement = outer.compose(self._placement or CycleTransform.identity())
+
+    def _sync_reference(self, pos: bool, rot: bool) -> None:
+        """DeepMimic's SyncKinCharNewCycle: the reference's root moved horizontally onto the
+        character's (pos) and turned to its heading (rot), at the current clip time."""
+        c_pos, c_orn = pb.getBasePositionAndOrientation(self.humanoid, physicsClientId=self.client)
+        r_pos, r_orn = self.reference.targets(self.clip_time, self._placement)[:2]
+        dyaw = heading_of(c_orn) - heading_of(r_orn) if rot else 0.0
+        self._place_outer(np.asarray(c_pos) if pos else r_pos, r_pos, dyaw)
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         opts = dict(options or {})
@@ -202,6 +270,7 @@ class HumanoidImitationEnv(gym.Env):
         self._k = 0
         pp = opts.get("planar_pose")
         self._placement = None if pp is None else placement_for(ref, self._t0, *map(float, pp))
+        self._cycle = self._cycle_of(self._t0)
         fr = ref.frame(self._t0, self._placement)
         set_pose(self.client, self.humanoid, fr.root_pos, fr.root_orn, fr.joints, fr.root_vel, fr.root_ang_vel, fr.joint_vel)
         obs, info = self._observe(fell=False, collision=False)
@@ -222,8 +291,14 @@ class HumanoidImitationEnv(gym.Env):
             spd(hum, _JOINTS, mode, targets, vel, force, kp, kd, physicsClientId=c)
             step(c)
         self._k += 1
+        if self.config.sync_root_pos or self.config.sync_root_rot:
+            c_now = self._cycle_of(self.clip_time)
+            if c_now != self._cycle:
+                self._cycle = c_now
+                self._sync_reference(self.config.sync_root_pos, self.config.sync_root_rot)
         fell, collision = self._contacts()
         obs, info = self._observe(fell, collision)
+        fell = info["fell"]
         terminated = bool(
             (self.config.early_termination and fell) or (self.config.terminate_on_collision and collision)
         )
@@ -338,6 +413,11 @@ class HumanoidImitationEnv(gym.Env):
             root_pos, root_orn, root_vel, root_ang_vel, joints, joint_vel, ee, com_vel,
             r_pos, r_orn, r_vel, r_ang_vel, r_joints, r_joint_vel, ref_ee, r_com_vel,
         )  # fmt: skip
+        # angle between the root rotations (DeepMimic QuatDiffTheta): |<q, q_ref>| = cos(theta / 2)
+        dot = abs(float(np.dot(root_orn, r_orn)))
+        rot_err = 2.0 * math.acos(min(dot, 1.0))
+        rot_fail = self._rot_fail_cos is not None and dot < self._rot_fail_cos
+        fell = fell or rot_fail
         obs = s.astype(np.float32)
         fs = self._feature_slice
         lx, _, lz = ls[layout.ROOT_LINK][0]  # root link COM: features.planar_pose(L[ROOT_LINK, 0:3], orn)
@@ -350,6 +430,8 @@ class HumanoidImitationEnv(gym.Env):
             "planar_pose": np.array([lx, -lz, h]),
             "reward_terms": terms,
             "fell": fell,
+            "root_rot_fail": rot_fail,
+            "root_rot_err": rot_err,
             "collision": collision,
         }
         self._last = {"reward": float(r)}

@@ -5,10 +5,15 @@ Every user mistake (a `DishError`) becomes one red line and a non-zero exit, nev
 
 from __future__ import annotations
 
+import ctypes
+import io
 import json
+import os
 import sys
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterator, Optional
 
 import typer
 from rich.console import Console
@@ -30,6 +35,13 @@ out = Console()
 err = Console(stderr=True)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+_STATE = {"verbose": False}
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v",
+                                       help="Show pybullet's own output and full tracebacks of internal errors.")) -> None:
+    _STATE["verbose"] = verbose
 
 # Options shared by every stage command.
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default configs/humanoid.yaml).")
@@ -37,7 +49,7 @@ RunOpt = typer.Option(None, "--run", help="Run name: artifacts go to <artifact_r
 IterOpt = typer.Option(1, "--iter", min=1, help="DISH iteration l (1 = no internal model yet).")
 SeedOpt = typer.Option(None, "--seed", help="Override the config's seed.")
 SetOpt = typer.Option(None, "--set", help="Override any config field: --set ppo.batch_size=1024 (repeatable).")
-ForceOpt = typer.Option(False, "--force", help="Overwrite a finished artifact.")
+ForceOpt = typer.Option(False, "--force", help="Redo a finished artifact; needed to replace one of a frozen run (the old one is kept until `artifacts gc`).")
 DeviceOpt = typer.Option(None, "--device", help="Torch device for learning: cpu, cuda or auto.")
 RootOpt = typer.Option(None, "--artifacts", help="Artifact root (default from config, 'artifacts').")
 
@@ -55,6 +67,95 @@ def _guard(fn: Callable[[], Any]) -> Any:
     except KeyboardInterrupt:
         err.print("[yellow]interrupted[/]: finished work is kept; rerun the same command to resume")
         raise typer.Exit(code=130)
+    except (typer.Exit, typer.Abort, SystemExit):
+        raise
+    except OSError as exc:  # a folder or file the user pointed at: unreadable, not a folder, disk full
+        if _STATE["verbose"]:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=2)
+    except Exception as exc:  # noqa: BLE001  (a bug: one line for the user, the traceback with --verbose)
+        if _STATE["verbose"]:
+            raise
+        first = (str(exc).strip().splitlines() or [""])[0][:300]
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {first} (rerun with --verbose for the traceback)",
+                  highlight=False, soft_wrap=True)
+        raise typer.Exit(code=1)
+
+
+def _flush_c_stdio() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
+@contextmanager
+def captured_c_output() -> Iterator[None]:
+    """Route file descriptors 1 and 2 to a scratch file while a stage runs, so pybullet's C-level
+    printing (build banner, `b3Warning ... urdfdom` lines, also from spawned workers, which inherit
+    the descriptors) never reaches the terminal; Python's sys.stdout / sys.stderr (rich tables and
+    progress bars) keep writing to the terminal through duplicates. `--verbose` leaves all as is."""
+    if _STATE["verbose"]:
+        yield
+        return
+    saved: dict[int, int] = {}
+    swapped: list[tuple[str, Any]] = []
+    scratch = tempfile.TemporaryFile()
+    try:
+        for fd, name in ((1, "stdout"), (2, "stderr")):
+            stream = getattr(sys, name)
+            try:
+                stream.flush()
+                saved[fd] = os.dup(fd)
+            except (OSError, ValueError):
+                continue
+            try:
+                on_fd = stream.fileno() == fd
+            except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
+                on_fd = False  # e.g. under a test runner: Python-level output is not on the fd
+            if on_fd:
+                clone = io.TextIOWrapper(os.fdopen(os.dup(saved[fd]), "wb"), encoding=getattr(stream, "encoding", None)
+                                         or "utf-8", errors="replace", line_buffering=True, write_through=True)
+                swapped.append((name, stream))
+                setattr(sys, name, clone)
+            os.dup2(scratch.fileno(), fd)
+        yield
+    finally:
+        _flush_c_stdio()
+        for fd, dup in saved.items():
+            os.dup2(dup, fd)
+            os.close(dup)
+        for name, stream in swapped:
+            clone = getattr(sys, name)
+            setattr(sys, name, stream)
+            try:
+                clone.close()
+            except OSError:
+                pass
+        scratch.close()
+
+
+def _preflight(cfg: Any, video: Optional[Path] = None) -> None:
+    """Checks that need no simulation, so a bad flag fails in a second, not after minutes of work."""
+    from dishctl.errors import ConfigError, NotBuiltError
+
+    if cfg.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device cuda: this torch build ({torch.__version__}) sees no CUDA device; "
+                              "use --device cpu (or auto)")
+    if video is not None:
+        if Path(video).suffix.lower() not in ("", ".mp4"):
+            raise ConfigError(f"--video {video}: expected an .mp4 path")
+        try:
+            import imageio.v2  # noqa: F401
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise NotBuiltError(f"--video {video}: writing mp4 needs the optional packages imageio and "
+                                "imageio-ffmpeg (pip install imageio imageio-ffmpeg); nothing was simulated") from None
 
 
 def default_config_path() -> Path:
@@ -76,6 +177,13 @@ def load_run_config(config: Optional[Path], run: Optional[str], seed: Optional[i
     if root is not None:
         overrides.append(f"artifact_root={root}")
     return _load(config if config is not None else default_config_path(), overrides)
+
+
+def _store(cfg_or_root: Any):
+    from dishctl.store import ArtifactStore
+
+    root = Path(getattr(cfg_or_root, "artifact_root", cfg_or_root))
+    return ArtifactStore(root, lock_wait_s=float(os.environ.get("DISHCTL_LOCK_WAIT_S", "0") or 0))
 
 
 class RichProgress:
@@ -144,14 +252,14 @@ def _flatten(d: dict[str, Any], prefix: str = "", limit: int = 60) -> dict[str, 
 
 
 def _run_stage(command: str, module: str, config, run, iteration, seed, sets, force, device, root, **opts):
-    from dishctl.store import ArtifactStore
-
     def go():
         cfg = load_run_config(config, run, seed, sets, device, root)
-        store = ArtifactStore(cfg.artifact_root)
-        mod = _stage_module(module)
-        with RichProgress() as progress:
-            res = mod.run(cfg, store, iteration=iteration, force=force, progress=progress, **opts)
+        _preflight(cfg, opts.get("video"))
+        store = _store(cfg)
+        with captured_c_output():
+            mod = _stage_module(module)
+            with RichProgress() as progress:
+                res = mod.run(cfg, store, iteration=iteration, force=force, progress=progress, **opts)
         _print_result(command, res)
         return res
 
@@ -231,21 +339,21 @@ def pipeline(
     iterations: Optional[int] = typer.Option(None, "--iterations", "-L", min=1, help="L (default from config)."),
 ) -> None:
     """Run the L-iteration DISH loop (Algorithm 2) as the same stage calls, resuming finished stages."""
-    from dishctl.store import ArtifactStore
-    from stages.pipeline import run_pipeline
-
     def go():
-        cfg = load_run_config(config, run, seed, sets, device, root)
-        if iterations is not None:
-            cfg = cfg.model_copy(update={"iterations": iterations})
-        store = ArtifactStore(cfg.artifact_root)
+        extra = list(sets or []) + ([f"iterations={iterations}"] if iterations is not None else [])
+        cfg = load_run_config(config, run, seed, extra, device, root)  # validated: L is capped
+        _preflight(cfg)
+        store = _store(cfg)
 
         def announce(step: str, res: Any) -> None:
             _print_result(step, res)
 
-        with RichProgress() as progress:
-            run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
-                         on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))
+        with captured_c_output():
+            from stages.pipeline import run_pipeline
+
+            with RichProgress() as progress:
+                run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
+                             on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))
 
     _guard(go)
 
@@ -267,9 +375,11 @@ def play(
 
     def go():
         cfg = load_run_config(config, None, None, sets, None, root)
-        mod = _stage_module("play")
-        rows = mod.run(cfg, policy=policy, clip=clip, task=task, command=command, episodes=episodes,
-                       seconds=seconds, seed=seed, video=video)
+        _preflight(cfg, video)
+        with captured_c_output():
+            mod = _stage_module("play")
+            rows = mod.run(cfg, policy=policy, clip=clip, task=task, command=command, episodes=episodes,
+                           seconds=seconds, seed=seed, video=video)
         if as_json:
             sys.stdout.write(json.dumps(rows, indent=2) + "\n")
             return
@@ -295,25 +405,73 @@ def play(
 def artifacts_ls(
     config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
     run: Optional[str] = typer.Option(None, "--run", help="Only this run."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON list of {id, status, finished, config_hash, metrics}."),
 ) -> None:
     """List artifacts: complete ones with their key metrics, unfinished ones as 'partial'."""
-    from dishctl.store import ArtifactStore
 
     def go():
-        store = ArtifactStore(root if root is not None else _root_from_config(config))
+        store = _store(root if root is not None else _root_from_config(config))
+        rows = []
+        for e in store.entries():
+            if run and not e.id.startswith(run + "/"):
+                continue
+            m = e.artifact.manifest if e.artifact is not None else {}
+            rows.append({"id": e.id, "status": e.status, "frozen": store.is_frozen(e.id.split("/")[0]),
+                         "finished": m.get("finished"), "config_hash": m.get("config_hash"),
+                         "metrics": m.get("metrics", {}), **({"problem": e.problem} if e.problem else {})})
+        if as_json:
+            sys.stdout.write(json.dumps(rows, indent=2, default=str) + "\n")
+            return
         t = Table(title=f"artifacts in {store.root}")
-        for col in ("id", "status", "finished", "config", "metrics"):
-            t.add_column(col)
-        for aid, status, art in store.list():
-            if run and not aid.startswith(run + "/"):
+        t.add_column("id", no_wrap=True)  # ids are what users copy: never cut
+        t.add_column("status", no_wrap=True)
+        t.add_column("finished", overflow="fold", max_width=20)
+        t.add_column("config", no_wrap=True, max_width=10)
+        t.add_column("metrics", overflow="fold", ratio=1)
+        colour = {"complete": "green", "partial": "yellow", "corrupt": "red"}
+        for r in rows:
+            status = f"[{colour[r['status']]}]{r['status']}[/]" + (" (frozen)" if r["frozen"] else "")
+            if r["status"] != "complete":
+                t.add_row(r["id"], status, "", "", r.get("problem", "") or "")
                 continue
-            if art is None:
-                t.add_row(aid, "[yellow]partial[/]", "", "", "")
-                continue
-            m = _flatten(art.metrics)
-            ms = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in list(m.items())[:4])
-            t.add_row(aid, "[green]complete[/]", art.manifest.get("finished", ""), art.manifest["config_hash"][:10], ms)
+            ms = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in list(_flatten(r["metrics"]).items())[:4])
+            t.add_row(r["id"], status, (r["finished"] or "")[:19], (r["config_hash"] or "")[:10], ms)
         out.print(t)
+
+    _guard(go)
+
+
+@artifacts_app.command("gc")
+def artifacts_gc(
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+    dry_run: bool = typer.Option(False, "--dry-run", help="Only list what would be deleted."),
+) -> None:
+    """Delete the replaced artifacts kept under <run>/iter-<l>/.replaced/ (nothing else)."""
+
+    def go():
+        store = _store(root if root is not None else _root_from_config(config))
+        gone = store.gc(dry_run=dry_run)
+        for p, n in gone:
+            out.print(f"{'would delete' if dry_run else 'deleted'}: {p} ({n / 1e6:.1f} MB)", highlight=False)
+        total = sum(n for _, n in gone) / 1e6
+        out.print(f"{len(gone)} replaced artifacts, {total:.1f} MB{' (dry run)' if dry_run else ' freed'}")
+
+    _guard(go)
+
+
+@artifacts_app.command("freeze")
+def artifacts_freeze(
+    run_name: str = typer.Argument(..., help="Run to freeze (its finished artifacts are never replaced without --force)."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+    undo: bool = typer.Option(False, "--undo", help="Unfreeze instead."),
+) -> None:
+    """Mark a run frozen (a FROZEN file in its folder), or unfreeze it with --undo."""
+
+    def go():
+        store = _store(root if root is not None else _root_from_config(config))
+        store.freeze(run_name, not undo)
+        out.print(f"run {run_name!r} is {'no longer ' if undo else ''}frozen")
 
     _guard(go)
 
@@ -324,11 +482,9 @@ def artifacts_show(
     config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
 ) -> None:
     """Show an artifact's manifest (inputs, files, provenance) and metrics as tables."""
-    from dishctl.store import ArtifactStore
-
     def go():
-        store = ArtifactStore(root if root is not None else _root_from_config(config))
-        art = store.get(artifact_id)
+        store = _store(root if root is not None else _root_from_config(config))
+        art = store.get(artifact_id, check=False)  # showing a damaged artifact is how one inspects it
         m = art.manifest
         t = Table(title=f"artifact {art.id}", show_header=False)
         for k in ("stage", "variant", "iteration", "seed", "config_hash", "dishctl_version", "git_commit", "started", "finished"):
@@ -360,10 +516,8 @@ def artifacts_verify(
     config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
 ) -> None:
     """Re-hash every payload file and report corruption; exits 1 if anything is wrong."""
-    from dishctl.store import ArtifactStore
-
     def go():
-        store = ArtifactStore(root if root is not None else _root_from_config(config))
+        store = _store(root if root is not None else _root_from_config(config))
         bad = 0
         results = store.verify(artifact_id)
         for aid, problems in results:

@@ -21,17 +21,31 @@ M = TypeVar("M", bound=BaseModel)
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping with the safe loader (loading a config never runs code)."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a folder, expected a YAML config file")
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
-        data = yaml.safe_load(p.read_text())
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config file ({exc.strerror or type(exc).__name__})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a text YAML file (byte {exc.start} is not UTF-8)") from None
+    if "\x00" in text:
+        raise ConfigError(f"{p}: not a text YAML file (contains NUL bytes)")
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"{p}{where}: malformed YAML: {problem}") from None
     if data is None:
-        return {}
+        # an empty file is almost always a mistake (a truncated copy); running the full paper
+        # profile from it silently would be worse. `{}` says "all defaults" on purpose.
+        raise ConfigError(f"{p}: config file is empty (write '{{}}' to use every default)")
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: top level must be a mapping of sections, got {type(data).__name__}")
     return data
@@ -78,7 +92,7 @@ def _format_validation(source: str, exc: ValidationError) -> str:
     if kind == "extra_forbidden":
         msg = "unknown field"
     else:
-        msg = first.get("msg", "invalid value")
+        msg = first.get("msg", "invalid value").removeprefix("Value error, ")
         if "input" in first and kind not in ("missing",):
             inp = first["input"]
             if not isinstance(inp, (dict, list)):

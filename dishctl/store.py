@@ -31,24 +31,40 @@ Loading never runs code: `load_torch` uses `torch.load(weights_only=True)`; YAML
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
 import hashlib
 import json
+import math
 import os
 import shutil
 import subprocess
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from pydantic import BaseModel
 
 from dishctl import __version__
 from dishctl.configio import canonical_json, config_hash
-from dishctl.errors import ArtifactError, SchemaError
+from dishctl.errors import ArtifactError, DataError, DishError, SchemaError
 
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1
 _PARTIAL = ".partial-"
+_REPLACED = ".replaced"   # <run>/iter-<l>/.replaced/<name>-<UTC stamp>/: replaced artifacts, kept until gc
+_LOCKS = ".locks"         # <root>/.locks/<run>+iter-<l>+<name>.lock: flock held by the one writer of an artifact
+FROZEN = "FROZEN"         # <run>/FROZEN: the run's finished artifacts are never replaced without --force
+_REQUIRED = ("schema_version", "id", "stage", "config", "config_hash", "inputs", "files")
+
+# How each stage's artifact is made, for the remedy of a missing-artifact error.
+_MAKES = {
+    "imitate": "dishctl imitate --run {run} --iter {it}",
+    "collect-rollouts": "dishctl collect-rollouts --run {run} --iter {it}",
+    "fit-latent": "dishctl fit-latent --run {run} --iter {it} --model {variant}",
+    "evaluate": "dishctl evaluate --run {run} --iter {it}",
+    "navigate": "dishctl navigate --run {run} --iter {it} --map {variant0}",
+}
 
 
 @dataclass(frozen=True)
@@ -97,6 +113,93 @@ class Artifact:
         return p
 
 
+def _stamp() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+
+
+# (resolved path, mtime_ns, size) -> sha256: each payload is hashed once per process while unchanged
+_HASHED: dict[tuple[str, int, int], str] = {}
+
+
+def file_problem(path: Path, meta: Any) -> str | None:
+    """Why `path` does not match its manifest entry {sha256, bytes}, or None when it does."""
+    if not isinstance(meta, dict) or not isinstance(meta.get("sha256"), str) or not isinstance(meta.get("bytes"), int):
+        return "manifest entry has no sha256/bytes"
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return "missing"
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or type(exc).__name__})"
+    if not path.is_file():
+        return "not a file"
+    if st.st_size != meta["bytes"]:
+        return f"size {st.st_size} != {meta['bytes']} bytes in the manifest (truncated or replaced)"
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    digest = _HASHED.get(key)
+    if digest is None:
+        try:
+            digest = sha256_file(path)
+        except OSError as exc:
+            return f"unreadable ({exc.strerror or type(exc).__name__})"
+        _HASHED[key] = digest
+    return None if digest == meta["sha256"] else "sha256 mismatch (corrupt)"
+
+
+def _config_diff(old: Any, new: Any, prefix: str = "", limit: int = 6) -> list[str]:
+    """Dotted keys whose values differ between two JSON-able configs: ['a.b: 1 -> 2', ...]."""
+    out: list[str] = []
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in sorted(set(old) | set(new), key=str):
+            if len(out) >= limit:
+                break
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if k not in old:
+                out.append(f"{key}: (absent) -> {json.dumps(new[k], default=str)[:60]}")
+            elif k not in new:
+                out.append(f"{key}: {json.dumps(old[k], default=str)[:60]} -> (absent)")
+            else:
+                out.extend(_config_diff(old[k], new[k], key, limit - len(out)))
+        if not prefix and len(out) >= limit:
+            out.append("...")
+        return out
+    if canonical_json(old) != canonical_json(new):
+        out.append(f"{prefix or '(config)'}: {json.dumps(old, default=str)[:60]} -> {json.dumps(new, default=str)[:60]}")
+    return out
+
+
+def _nan_tensors(obj: Any) -> tuple[int, int]:
+    """(tensors holding NaN, floating tensors) inside a loaded torch payload."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() or obj.is_complex():
+            return int(bool(torch.isnan(obj).any())), 1
+        return 0, 0
+    items = obj.values() if isinstance(obj, dict) else obj if isinstance(obj, (list, tuple)) else ()
+    bad = total = 0
+    for v in items:
+        b, t = _nan_tensors(v)
+        bad, total = bad + b, total + t
+    if isinstance(obj, float) and math.isnan(obj):
+        bad, total = bad + 1, total + 1
+    return bad, total
+
+
+def check_payload(directory: Path) -> None:
+    """Refuse degenerate outputs before an artifact is finished: a torch payload with NaN tensors."""
+    for p in sorted(directory.glob("*.pt")):
+        if not p.is_file() or p.name.startswith("ckpt_"):  # history checkpoints: latest.pt stands for them
+            continue
+        try:
+            payload = load_torch(p, "payload")
+        except ArtifactError:
+            continue  # not a torch file this check can judge; its stage's reader owns its format
+        bad, total = _nan_tensors(payload)
+        if bad:
+            raise DataError(f"{p.name}: {bad} of {total} tensors contain NaN (training diverged)")
+
+
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -133,28 +236,65 @@ def _to_jsonable(cfg: Any) -> Any:
 
 
 class StageWriter:
-    """Context manager writing one artifact atomically. See the module docstring."""
+    """Context manager writing one artifact atomically, as its only writer. See the module docstring.
+
+    On entry it takes the artifact's lock (a second writer of the same artifact refuses with one
+    line, or waits up to the store's `lock_wait_s`), verifies every input's files against their
+    manifests, and refuses to replace a finished artifact of a frozen run without `force`. On a clean
+    exit it checks the payload (`check_payload`, then `validate(dir)` if given), writes the
+    manifest, moves a replaced artifact to `<run>/iter-<l>/.replaced/<name>-<stamp>/` (kept until
+    `ArtifactStore.gc`) and renames the partial folder into place.
+    """
 
     def __init__(self, store: "ArtifactStore", key: ArtifactKey, config: Any, inputs: list[Artifact],
-                 seed: int | None, force: bool):
+                 seed: int | None, force: bool, validate: Callable[[Path], None] | None = None):
         self.store, self.key, self.seed, self.force = store, key, seed, force
         self.config = _to_jsonable(config)
         self.inputs = inputs
+        self.validate = validate
         self.final = store.path_of(key)
         self.dir = self.final.parent / (_PARTIAL + key.name)
         self.metrics: dict[str, Any] = {}
         self.extra: dict[str, Any] = {}
         self.started = _now()
         self.artifact: Artifact | None = None
+        self._lock_fd: int | None = None
+        self._replacing: str | None = None  # why the finished artifact is replaced
 
     def __enter__(self) -> "StageWriter":
-        if (self.final / MANIFEST).is_file() and not self.force:
-            # A finished artifact made from this very config and these inputs is never redone
-            # without --force; a stale one (config or inputs changed) is rebuilt and replaced,
-            # as `dvc repro` does, so a changed field makes the stage run again.
-            if self.store.up_to_date(self.key, self.config, self.inputs) is not None:
+        self._lock_fd = self.store._lock(self.key)
+        try:
+            self._prepare()
+        except BaseException:
+            self._unlock()
+            raise
+        return self
+
+    def _prepare(self) -> None:
+        for a in self.inputs:
+            self.store.check(a)
+        if self.final.exists():
+            try:
+                old = self.store.find(self.key)
+            except ArtifactError as exc:
+                old, why = None, f"its manifest is unreadable ({exc})"
+            else:
+                why = self.store.stale_reason(old, self.config, self.inputs) if old is not None else "it is unfinished"
+            if why is None and not self.force:
+                # A finished artifact made from this very config and these inputs is never redone
+                # without --force; a stale one (config or inputs changed) is rebuilt, as `dvc repro`
+                # does, and the old one is kept aside.
                 raise ArtifactError(f"artifact {self.key.id} already exists and is up to date; pass --force to redo it")
-            self.extra["replaced_config_hash"] = self.store.find(self.key).manifest.get("config_hash")
+            why = why or "--force"
+            if self.store.is_frozen(self.key.run) and not self.force:
+                raise ArtifactError(
+                    f"artifact {self.key.id} belongs to the frozen run {self.key.run!r} and would be replaced because "
+                    f"{why}; check the command (or pass --force to replace it; the old one is kept under "
+                    f"{_REPLACED}/ until `dishctl artifacts gc`)"
+                )
+            self._replacing = why
+            if old is not None:
+                self.extra["replaced_config_hash"] = old.manifest.get("config_hash")
         self.dir.mkdir(parents=True, exist_ok=True)
         marker = self.dir / ".config_hash"
         h = config_hash({"config": self.config, "inputs": [a.digest for a in self.inputs]})
@@ -163,16 +303,38 @@ class StageWriter:
             shutil.rmtree(self.dir)
             self.dir.mkdir(parents=True)
         marker.write_text(h)
-        return self
+
+    def _unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor releases the flock
+            self._lock_fd = None
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None:
-            return False  # keep the partial folder for resumption; nothing looks complete
+        try:
+            if exc_type is None:
+                self._commit()
+        finally:
+            self._unlock()
+        return False  # on an exception the partial folder stays for resumption; nothing looks complete
+
+    def _commit(self) -> None:
+        try:
+            check_payload(self.dir)
+            if self.validate is not None:
+                self.validate(self.dir)
+        except DishError as exc:
+            kept = "the previous artifact is kept" if self.final.exists() else "nothing was written"
+            raise DataError(f"refused to finish artifact {self.key.id}: {exc}; {kept}") from None
         files = {}
         for p in sorted(self.dir.rglob("*")):
-            if p.is_file() and p.name not in (MANIFEST, ".config_hash"):
+            if p.is_file() and p.name not in (MANIFEST, ".config_hash", MANIFEST + ".tmp"):
                 rel = p.relative_to(self.dir).as_posix()
                 files[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        aside = None
+        if self.final.exists():
+            aside = self.final.parent / _REPLACED / f"{self.key.name}-{_stamp()}"
+            self.extra["replaced"] = {"kept_at": aside.relative_to(self.store.root).as_posix(),
+                                      "why": self._replacing or "--force"}
         manifest = {
             "schema_version": MANIFEST_SCHEMA,
             "id": self.key.id,
@@ -194,26 +356,42 @@ class StageWriter:
         }
         (self.dir / ".config_hash").unlink(missing_ok=True)
         tmp = self.dir / (MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True))
+        with open(tmp, "w") as f:
+            f.write(json.dumps(manifest, indent=2, sort_keys=True))
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, self.dir / MANIFEST)
-        if self.final.exists():
-            trash = self.final.parent / (".trash-" + self.key.name)
-            if trash.exists():
-                shutil.rmtree(trash)
-            os.replace(self.final, trash)
-            os.replace(self.dir, self.final)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(self.dir, self.final)
+        if aside is not None:
+            aside.parent.mkdir(exist_ok=True)
+            os.replace(self.final, aside)  # kept, never deleted here: `artifacts gc` removes it
+        os.replace(self.dir, self.final)
         self.artifact = Artifact(self.key.id, self.final, manifest)
-        return False
+
+
+@dataclass
+class Entry:
+    """One artifact folder as `ArtifactStore.list` sees it."""
+
+    id: str
+    status: str  # 'complete' | 'partial' | 'corrupt'
+    path: Path
+    artifact: Artifact | None = None
+    problem: str | None = None  # why a 'corrupt' entry cannot be read
+
+    def __iter__(self):  # unpacks as (id, status, artifact), the shape `list` always had
+        return iter((self.id, self.status, self.artifact))
 
 
 class ArtifactStore:
-    """Artifacts under one root folder (default `artifacts/`)."""
+    """Artifacts under one root folder (default `artifacts/`).
 
-    def __init__(self, root: str | Path):
+    `lock_wait_s`: how long a second writer of the same artifact waits for the first (0: refuse)."""
+
+    def __init__(self, root: str | Path, lock_wait_s: float = 0.0):
         self.root = Path(root)
+        self.lock_wait_s = float(lock_wait_s)
+        if self.root.exists() and not self.root.is_dir():
+            raise ArtifactError(f"artifact root {self.root}: is a file, not a folder")
 
     def path_of(self, key: ArtifactKey) -> Path:
         return self.root / key.run / f"iter-{key.iteration}" / key.name
@@ -222,85 +400,252 @@ class ArtifactStore:
         return self.root / key.run / f"iter-{key.iteration}" / (_PARTIAL + key.name)
 
     def writer(self, key: ArtifactKey, config: Any, inputs: list[Artifact] | None = None, *,
-               seed: int | None = None, force: bool = False) -> StageWriter:
-        return StageWriter(self, key, config, list(inputs or []), seed, force)
+               seed: int | None = None, force: bool = False,
+               validate: Callable[[Path], None] | None = None) -> StageWriter:
+        return StageWriter(self, key, config, list(inputs or []), seed, force, validate)
 
+    # ------------------------------------------------------------------ locking, freezing
+    def _lock(self, key: ArtifactKey) -> int:
+        """Take the exclusive flock of `key`'s writer; `ArtifactError` naming the holder if busy."""
+        # one folder of lock files at the root, so a run's own folder (a shipped, frozen one) stays untouched
+        d = self.root / _LOCKS
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            fd = os.open(d / f"{key.run}+iter-{key.iteration}+{key.name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise ArtifactError(f"artifact {key.id}: cannot create its folder or lock "
+                                f"({exc.strerror or type(exc).__name__}: {exc.filename})") from None
+        deadline = time.monotonic() + self.lock_wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    try:
+                        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+                    except OSError:
+                        holder = "unknown"
+                    os.close(fd)
+                    waited = f" (waited {self.lock_wait_s:.0f} s)" if self.lock_wait_s > 0 else ""
+                    raise ArtifactError(
+                        f"artifact {key.id} is being written by another dishctl process ({holder}){waited}; "
+                        "wait for it to finish, then rerun"
+                    ) from None
+                time.sleep(0.2)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}, since {_now()}".encode(), 0)
+        return fd
+
+    def is_frozen(self, run: str) -> bool:
+        return (self.root / run / FROZEN).is_file()
+
+    def freeze(self, run: str, frozen: bool = True) -> None:
+        p = self.root / run / FROZEN
+        if not (self.root / run).is_dir():
+            raise ArtifactError(f"run {run!r} not found under {self.root}")
+        if frozen:
+            p.write_text("Finished artifacts of this run are not replaced without --force "
+                         "(`dishctl artifacts unfreeze` removes this file).\n")
+        else:
+            p.unlink(missing_ok=True)
+
+    # ------------------------------------------------------------------ reading
     def _read(self, aid: str, path: Path) -> Artifact:
         try:
             manifest = json.loads((path / MANIFEST).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ArtifactError(f"artifact {aid}: unreadable manifest ({exc})") from None
+        if not isinstance(manifest, dict):
+            raise ArtifactError(f"artifact {aid}: corrupt manifest (not a JSON object)")
         ver = manifest.get("schema_version")
         if ver != MANIFEST_SCHEMA:
             raise SchemaError(
                 f"artifact {aid}: manifest schema_version {ver!r}, this dishctl reads {MANIFEST_SCHEMA}"
             )
+        missing = [k for k in _REQUIRED if k not in manifest]
+        if missing:
+            raise ArtifactError(f"artifact {aid}: corrupt manifest: missing {', '.join(map(repr, missing))}")
+        files, inputs = manifest["files"], manifest["inputs"]
+        if not isinstance(files, dict) or not all(
+                isinstance(m, dict) and isinstance(m.get("sha256"), str) and isinstance(m.get("bytes"), int)
+                for m in files.values()):
+            raise ArtifactError(f"artifact {aid}: corrupt manifest: 'files' must map names to {{sha256, bytes}}")
+        if not isinstance(inputs, list) or not all(isinstance(i, dict) and "id" in i and "digest" in i for i in inputs):
+            raise ArtifactError(f"artifact {aid}: corrupt manifest: 'inputs' must be a list of {{id, digest}}")
         return Artifact(aid, path, manifest)
 
     def find(self, key: ArtifactKey) -> Artifact | None:
         p = self.path_of(key)
         return self._read(key.id, p) if (p / MANIFEST).is_file() else None
 
-    def get(self, key_or_id: ArtifactKey | str, stage: str | None = None) -> Artifact:
-        """A finished artifact by key or id; `ArtifactError` if missing or of another stage."""
+    def problems(self, art: Artifact) -> list[str]:
+        """What is wrong with an artifact's payload ('<file>: <why>'), using the per-process hash cache."""
+        out = []
+        for name, meta in art.manifest["files"].items():
+            why = file_problem(art.path / name, meta)
+            if why:
+                out.append(f"{name}: {why}")
+        return out
+
+    def check(self, art: Artifact) -> Artifact:
+        """`art` if every payload file matches its manifest (sha256, bytes); else `ArtifactError`."""
+        bad = self.problems(art)
+        if bad:
+            more = f" (+{len(bad) - 1} more)" if len(bad) > 1 else ""
+            raise ArtifactError(f"artifact {art.id}: {art.path / bad[0].split(':')[0]}: {bad[0].split(': ', 1)[1]}{more}; "
+                                "`dishctl artifacts verify` lists every problem")
+        return art
+
+    def get(self, key_or_id: ArtifactKey | str, stage: str | None = None, *, check: bool = True) -> Artifact:
+        """A finished artifact by key or id, its files verified against the manifest (`check`);
+        `ArtifactError` if missing, corrupt or of another stage."""
         aid = key_or_id.id if isinstance(key_or_id, ArtifactKey) else str(key_or_id).strip("/")
         path = self.root / aid
         if ".." in Path(aid).parts or not (path / MANIFEST).is_file():
-            hint = " (it exists but is unfinished)" if (path.parent / (_PARTIAL + path.name)).exists() else ""
-            raise ArtifactError(f"artifact {aid!r} not found under {self.root}{hint}")
+            raise ArtifactError(self._missing(aid, path, key_or_id if isinstance(key_or_id, ArtifactKey) else None))
         art = self._read(aid, path)
         if stage is not None and art.stage != stage:
             raise ArtifactError(f"artifact {aid} is a {art.stage!r} artifact, expected {stage!r}")
-        return art
+        return self.check(art) if check else art
+
+    def _missing(self, aid: str, path: Path, key: ArtifactKey | None) -> str:
+        msg = f"artifact {aid!r} not found under {self.root}"
+        if (path.parent / (_PARTIAL + path.name)).exists():
+            return msg + " (it exists but is unfinished: rerun the stage that makes it to resume)"
+        parts = Path(aid).parts
+        if ".." in parts or len(parts) != 3 or not parts[1].startswith("iter-"):
+            return msg + " (artifact ids look like <run>/iter-<l>/<stage>[-<variant>])"
+        run, it, name = parts
+        elsewhere = [r.name for r in sorted(self.root.iterdir()) if r.is_dir() and r.name != run
+                     and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
+        stage = key.stage if key else next((s for s in sorted(_MAKES, key=len, reverse=True)
+                                            if name == s or name.startswith(s + "-")), None)
+        hints = []
+        if stage in _MAKES:
+            variant = key.variant if key else name[len(stage) + 1:] or ""
+            cmd = _MAKES[stage].format(run=run, it=it[5:], variant=variant or "dish",
+                                       variant0=(variant or "bugtrap").split("-")[0])
+            hints.append(f"make it with `{cmd}`")
+        if elsewhere:
+            hints.append("or use " + ", ".join(f"--run {r}" for r in elsewhere) + " (has it)")
+        if not (self.root / run).is_dir():
+            msg += f"; there is no run {run!r}"
+        return msg + ("; " + " ".join(hints) if hints else "")
+
+    def stale_reason(self, art: Artifact, config: Any, inputs: list[Artifact]) -> str | None:
+        """Why `art` is not what `config` + `inputs` would make (None: it is up to date)."""
+        config = _to_jsonable(config)
+        if art.manifest["config_hash"] != config_hash(config):
+            diff = _config_diff(art.manifest.get("config"), config)
+            return "its config differs: " + ("; ".join(diff) if diff else "(hash only)")
+        want = [(a.id, a.digest) for a in inputs]
+        have = [(i["id"], i["digest"]) for i in art.manifest["inputs"]]
+        if want != have:
+            changed = sorted({i for i, _ in want} ^ {i for i, _ in have}
+                             | {i for (i, d) in want if (i, d) not in have})
+            return "its inputs changed: " + ", ".join(changed)
+        bad = self.problems(art)
+        if bad:
+            return "its files no longer match its manifest: " + "; ".join(bad[:3])
+        return None
 
     def up_to_date(self, key: ArtifactKey, config: Any, inputs: list[Artifact]) -> Artifact | None:
-        """The finished artifact for `key` if it was made from this config and these inputs."""
-        art = self.find(key)
+        """The finished artifact for `key` if it was made from this config and these inputs and its
+        files are intact (a truncated payload is not up to date)."""
+        try:
+            art = self.find(key)
+        except ArtifactError:
+            return None
         if art is None:
             return None
-        if art.manifest.get("config_hash") != config_hash(_to_jsonable(config)):
-            return None
-        want = [(a.id, a.digest) for a in inputs]
-        have = [(i["id"], i["digest"]) for i in art.manifest.get("inputs", [])]
-        return art if want == have else None
+        return art if self.stale_reason(art, config, inputs) is None else None
 
     def iter_artifacts(self) -> Iterator[tuple[str, str, Path]]:
-        """(id, status, path) for every artifact folder: status 'complete' or 'partial'."""
+        """(id, status, path) for every artifact folder: status 'complete', 'partial' or 'corrupt'
+        (a folder that cannot be listed, or has no manifest)."""
         if not self.root.is_dir():
             return
-        for run in sorted(p for p in self.root.iterdir() if p.is_dir()):
-            for it in sorted(p for p in run.iterdir() if p.is_dir() and p.name.startswith("iter-")):
-                for st in sorted(p for p in it.iterdir() if p.is_dir()):
+
+        def dirs(p: Path) -> list[Path]:
+            try:
+                return sorted(c for c in p.iterdir() if c.is_dir())
+            except OSError:
+                return []
+
+        for run in (p for p in dirs(self.root) if not p.name.startswith(".")):
+            for it in (p for p in dirs(run) if p.name.startswith("iter-")):
+                try:
+                    children = sorted(it.iterdir())
+                except OSError:
+                    yield f"{run.name}/{it.name}", "corrupt", it
+                    continue
+                for st in children:
+                    if not st.is_dir() or st.name.startswith((".trash-", _REPLACED)):
+                        continue
                     if st.name.startswith(_PARTIAL):
                         yield f"{run.name}/{it.name}/{st.name[len(_PARTIAL):]}", "partial", st
-                    elif st.name.startswith(".trash-"):
-                        continue
                     elif (st / MANIFEST).is_file():
                         yield f"{run.name}/{it.name}/{st.name}", "complete", st
 
-    def list(self) -> list[tuple[str, str, Artifact | None]]:
+    def entries(self) -> list[Entry]:
+        """Every artifact folder; one unreadable manifest is a 'corrupt' entry, not an error."""
         out = []
         for aid, status, path in self.iter_artifacts():
-            art = self._read(aid, path) if status == "complete" else None
-            out.append((aid, status, art))
+            if status != "complete":
+                out.append(Entry(aid, status, path, problem="unreadable folder" if status == "corrupt" else None))
+                continue
+            try:
+                out.append(Entry(aid, status, path, self._read(aid, path)))
+            except (ArtifactError, SchemaError) as exc:
+                out.append(Entry(aid, "corrupt", path, problem=str(exc)))
         return out
 
+    def list(self) -> list[Entry]:
+        """Entries that unpack as (id, status, artifact-or-None)."""
+        return self.entries()
+
     def verify(self, aid: str | None = None) -> list[tuple[str, list[str]]]:
-        """Re-hash payloads. Returns (id, problems) per complete artifact (empty list = intact)."""
+        """Re-hash payloads. Returns (id, problems) per complete or corrupt artifact (empty = intact)."""
+        _HASHED.clear()  # verify re-reads every byte, whatever this process saw before
+        if aid:
+            try:
+                arts: list[Any] = [self.get(aid, check=False)]
+            except (ArtifactError, SchemaError) as exc:
+                if not (self.root / aid.strip("/") / MANIFEST).is_file():
+                    raise
+                return [(aid.strip("/"), [f"manifest: {exc}"])]
+        else:
+            arts = [e.artifact if e.artifact is not None else e for e in self.entries() if e.status != "partial"]
         results = []
-        targets = [self.get(aid)] if aid else [a for _, s, a in self.list() if s == "complete"]
-        for art in targets:
-            problems = []
-            for name, meta in art.manifest.get("files", {}).items():
-                p = art.path / name
-                if not p.is_file():
-                    problems.append(f"{name}: missing")
-                elif p.stat().st_size != meta["bytes"]:
-                    problems.append(f"{name}: size {p.stat().st_size} != {meta['bytes']}")
-                elif sha256_file(p) != meta["sha256"]:
-                    problems.append(f"{name}: sha256 mismatch (corrupt)")
-            results.append((art.id, problems))
+        for a in arts:
+            if isinstance(a, Entry):
+                results.append((a.id, [f"manifest: {a.problem}"]))
+            else:
+                results.append((a.id, self.problems(a)))
         return results
+
+    # ------------------------------------------------------------------ garbage collection
+    def replaced(self) -> list[Path]:
+        """Folders of replaced artifacts kept aside (and leftovers of older dishctl versions)."""
+        out: list[Path] = []
+        if not self.root.is_dir():
+            return out
+        for run in (p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            for it in (p for p in run.iterdir() if p.is_dir() and p.name.startswith("iter-")):
+                out += sorted(p for p in (it / _REPLACED).glob("*") if p.is_dir()) if (it / _REPLACED).is_dir() else []
+                out += sorted(p for p in it.glob(".trash-*") if p.is_dir())
+        return out
+
+    def gc(self, dry_run: bool = False) -> list[tuple[Path, int]]:
+        """Delete the replaced artifacts kept aside; returns (folder, bytes) of each."""
+        out = []
+        for p in self.replaced():
+            size = sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+            if not dry_run:
+                shutil.rmtree(p)
+            out.append((p, size))
+        return out
 
 
 def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
@@ -311,8 +656,12 @@ def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
 
     try:
         return torch.load(Path(path), map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+    except FileNotFoundError:
+        raise ArtifactError(f"{path}: {what} not found") from None
+    except Exception as exc:  # noqa: BLE001  (a corrupt file raises KeyError, IndexError, struct.error, ...)
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if not isinstance(exc, (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError)):
+            first = f"corrupt or truncated: {type(exc).__name__} {first}"
         raise ArtifactError(f"{path}: refused to load {what}: not a tensor-only torch file ({first[:160]})") from None
 
 

@@ -49,7 +49,9 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     inputs.append(m_art)
 
     key = ArtifactKey(cfg.run, iteration, "navigate", variant=f"{spec.name}-{nc.planner_kind}-{nc.model}")
-    stage_cfg = {"navigate": nc.model_dump(mode="json"), "map": spec.model_dump(mode="json"),
+    # the map is identified by what it resolves to (its name; its content is hashed below), not the
+    # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
+    stage_cfg = {"navigate": {**nc.model_dump(mode="json"), "map": spec.name}, "map": spec.model_dump(mode="json"),
                  "env": cfg.env.model_dump(mode="json"), "policy": policy}
     done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:

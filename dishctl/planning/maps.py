@@ -43,10 +43,10 @@ Point = tuple[float, float]
 class BoundsSpec(StrictModel):
     """Axis-aligned arena in (X, Y), metres."""
 
-    x_min: float = Field(description="Smallest X [m].")
-    x_max: float = Field(description="Largest X [m].")
-    y_min: float = Field(description="Smallest Y [m].")
-    y_max: float = Field(description="Largest Y [m].")
+    x_min: float = Field(ge=-1e4, le=1e4, description="Smallest X [m] (within 10 km).")
+    x_max: float = Field(ge=-1e4, le=1e4, description="Largest X [m] (within 10 km).")
+    y_min: float = Field(ge=-1e4, le=1e4, description="Smallest Y [m] (within 10 km).")
+    y_max: float = Field(ge=-1e4, le=1e4, description="Largest Y [m] (within 10 km).")
 
     @model_validator(mode="after")
     def _ordered(self):

@@ -202,6 +202,8 @@ class RichProgress:
         return self
 
     def __exit__(self, *a: Any) -> None:
+        if not self.tasks:  # nothing was shown: leave no blank line before the result or error
+            self.bar.live.transient = True
         self.bar.__exit__(*a)
 
     def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from dishctl.errors import DataError
 from dishctl.latent.collect import PolicySpec, collect
 from dishctl.store import ArtifactKey, ArtifactStore
 from stages._common import StageResult, no_progress, reuse_or_none
@@ -37,6 +38,10 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
         return done
     with store.writer(key, stage_cfg, inputs, seed=cc.seed, force=force) as w:
         summary = collect(w.dir / ROLLOUTS_FILE, cc, spec, env_config=cfg.env, progress=progress)
+        if summary["n_windows"] == 0:  # nothing a model could train on: never finish (or replace) with it
+            raise DataError(f"collect-rollouts: {summary['n_episodes']} episodes gave 0 windows of K = {cc.K} model "
+                            f"steps (collect.episode_seconds = {cc.episode_seconds} s, {summary['n_fell']} fell); "
+                            "nothing was written")
         w.metrics.update({k: (round(v, 2) if isinstance(v, float) else v) for k, v in summary.items()})
         w.extra["policy"] = spec.to_dict() if not inputs else {"artifact": inputs[0].id}
     lines = [f"rollouts: {w.artifact.path / ROLLOUTS_FILE}",

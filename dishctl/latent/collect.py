@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dishctl.errors import ConfigError, DataError
+from dishctl.errors import ConfigError, DataError, DishError
 from dishctl.latent.commands import nearest_task, sample_schedule
 from dishctl.latent.config import CollectConfig
 from dishctl.latent.rollouts import EpisodeData, RolloutWriter
@@ -113,12 +113,21 @@ def _worker_init(env_config: dict, policy: PolicySpec) -> None:
     from dishctl.sim.env import HumanoidImitationEnv
 
     torch.set_num_threads(1)  # one core per worker: parallelism comes from the processes
-    _W["env"] = HumanoidImitationEnv(env_config)
-    _W["policy"] = build_policy(policy)
+    try:
+        _W["env"] = HumanoidImitationEnv(env_config)
+        _W["policy"] = build_policy(policy)
+    except Exception as exc:  # noqa: BLE001
+        # A Pool restarts a worker whose initializer raises, forever; an error no restart can fix
+        # (a bad policy name, a corrupt checkpoint) is kept and raised by the first job instead,
+        # which hands it to the parent once.
+        _W["init_error"] = exc if isinstance(exc, DishError) else DataError(
+            f"collect worker: cannot build the env or the policy {policy.ref!r}: {type(exc).__name__}: {exc}")
     _W["task_h"] = env_config.get("task_h")
 
 
 def _worker_job(job: tuple[int, int, np.ndarray, int]) -> tuple[int, EpisodeData]:
+    if "init_error" in _W:
+        raise _W["init_error"]
     i, seed, h, schedule = job
     return i, run_episode(_W["env"], _W["policy"], h, seed, _W["task_h"], schedule)
 
@@ -178,8 +187,9 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
             if pool is not None:
                 pool.terminate()
                 pool.join()
-            elif _W.get("env") is not None:
-                _W["env"].close()
+            else:
+                if _W.get("env") is not None:
+                    _W["env"].close()
                 _W.clear()
     return {**writer.summary, "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9),
             "wall_s": time.perf_counter() - t0}

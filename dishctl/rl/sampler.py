@@ -41,7 +41,19 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "N
 
 
 class WorkerFailure(DishError):
-    """Sampling workers kept dying; the message says how often and why."""
+    """A sampling worker raised (raised once, never retried: a restart cannot fix a config or
+    artifact error) or workers kept dying; the message says which and why in one line, `detail`
+    holds the worker's traceback."""
+
+    def __init__(self, message: str, detail: str | None = None):
+        super().__init__(message)
+        self.detail = detail
+
+
+def _one_line(exc: BaseException) -> str:
+    """A worker's exception as one line: a DishError's own message, else 'Type: first line'."""
+    text = (str(exc).strip().splitlines() or [""])[0][:300]
+    return text if isinstance(exc, DishError) else f"{type(exc).__name__}: {text}"
 
 
 @dataclass
@@ -294,9 +306,16 @@ def _worker_main(conn, args: WorkerArgs) -> None:
     """Command loop of a local worker process: ('reseed', key) | ('sample', params, n) | ('close',)."""
     import sys
 
+    import traceback
+
     if "torch" in sys.modules:  # only if some env code imported it: keep it to one thread
         sys.modules["torch"].set_num_threads(1)
-    worker = RolloutWorker(**vars(args))
+    try:
+        worker = RolloutWorker(**vars(args))
+    except Exception as exc:  # noqa: BLE001  (deterministic: the parent raises it once, no restart)
+        conn.send(("fatal", _one_line(exc), traceback.format_exc()))
+        conn.close()
+        return
     conn.send(("ready", os.getpid()))
     while True:
         try:
@@ -313,11 +332,9 @@ def _worker_main(conn, args: WorkerArgs) -> None:
             elif cmd == "sample":
                 conn.send(("segment", worker.sample(msg[1], msg[2])))
             else:
-                conn.send(("error", f"unknown command {cmd!r}"))
-        except Exception as exc:  # noqa: BLE001  (reported to the learner, which raises it)
-            import traceback
-
-            conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+                conn.send(("error", f"unknown command {cmd!r}", ""))
+        except Exception as exc:  # noqa: BLE001  (reported to the learner, which raises it once)
+            conn.send(("error", _one_line(exc), traceback.format_exc()))
     worker.close()
     conn.close()
 
@@ -365,10 +382,15 @@ class LocalSampler(Sampler):
         self.procs[i], self.conns[i] = p, parent
 
     def _await_ready(self, i: int) -> None:
-        kind, pid = self._recv(i, self.start_timeout_s)
-        if kind != "ready":
-            raise WorkerFailure(f"sampler worker {i}: did not start ({kind}: {pid})")
-        self.pids[i] = pid
+        try:
+            msg = self._recv(i, self.start_timeout_s)
+        except _Dead as exc:
+            raise WorkerFailure(f"sampler worker {i}: died while starting ({exc})") from None
+        if msg[0] == "fatal":  # building the envs raised: the same would happen after any restart
+            raise WorkerFailure(f"sampler worker {i}: could not start: {msg[1]}", detail=msg[2])
+        if msg[0] != "ready":
+            raise WorkerFailure(f"sampler worker {i}: did not start ({msg[0]}: {msg[1]})")
+        self.pids[i] = msg[1]
 
     def worker_pids(self) -> list[int]:
         return list(self.pids)
@@ -412,13 +434,16 @@ class LocalSampler(Sampler):
         self._start(i)
         self._await_ready(i)
         self.conns[i].send(("reseed", self.reseed_key))
-        kind, payload = self._recv(i, self.timeout_s)
+        kind, payload, *detail = self._recv(i, self.timeout_s)
         if kind != "ok":
-            raise WorkerFailure(f"sampler worker {i}: reseed after restart failed: {payload}")
+            raise WorkerFailure(f"sampler worker {i}: reseed after restart failed: {payload}",
+                                detail=detail[0] if detail else None)
 
-    def _check(self, i: int, kind: str, payload: Any) -> None:
-        if kind == "error":
-            raise WorkerFailure(f"sampler worker {i} raised: {payload}")
+    def _check(self, i: int, msg: tuple) -> Any:
+        """The payload of a worker's answer; a worker's exception is raised here, once."""
+        if msg[0] == "error":
+            raise WorkerFailure(f"sampler worker {i} raised: {msg[1]}", detail=msg[2] if len(msg) > 2 else None)
+        return msg[1]
 
     def reseed(self, key: int) -> None:
         self.reseed_key = key
@@ -429,8 +454,7 @@ class LocalSampler(Sampler):
                 pass
         for i in range(len(self.args)):
             try:
-                kind, payload = self._recv(i, self.timeout_s)
-                self._check(i, kind, payload)
+                self._check(i, self._recv(i, self.timeout_s))
             except _Dead as exc:
                 self._replace(i, str(exc))  # the replacement is reseeded with `key`
 
@@ -449,9 +473,7 @@ class LocalSampler(Sampler):
                     if resend[i]:
                         self.conns[i].send(("sample", params, n_steps))
                         resend[i] = False
-                    kind, payload = self._recv(i, self.timeout_s)
-                    self._check(i, kind, payload)
-                    out[i] = payload
+                    out[i] = self._check(i, self._recv(i, self.timeout_s))
                 except (_Dead, OSError, BrokenPipeError) as exc:
                     # the dead worker's partial segment never arrives; its replacement re-samples all of it
                     self._replace(i, str(exc) or type(exc).__name__)
@@ -500,7 +522,21 @@ class RaySampler(Sampler):
         env = {"env_vars": {k: "1" for k in _THREAD_VARS}}
         self._runtime_env = env
         self.actors = [self._Remote.options(runtime_env=env).remote(**vars(a)) for a in args]
-        ray.get([a.ping.remote() for a in self.actors], timeout=300)
+        self._get([a.ping.remote() for a in self.actors], 300, "start")
+
+    def _get(self, ref: Any, timeout: float, what: str) -> Any:
+        """ray.get, with an error raised inside an actor (its method or its constructor) turned into
+        one WorkerFailure: deterministic, so never retried. Crashes and timeouts pass through."""
+        ex = self.ray.exceptions
+        try:
+            return self.ray.get(ref, timeout=timeout)
+        except ex.RayTaskError as exc:
+            cause = getattr(exc, "cause", None) or exc
+            raise WorkerFailure(f"sampler Ray worker raised during {what}: {_one_line(cause)}", detail=str(exc)) from None
+        except ex.RayActorError as exc:
+            if getattr(exc, "actor_init_failed", False):
+                raise WorkerFailure(f"sampler Ray worker could not start: {_one_line(exc)}", detail=str(exc)) from None
+            raise
 
     def worker_pids(self) -> list[int]:
         return self.ray.get([a.ping.remote() for a in self.actors])
@@ -516,14 +552,14 @@ class RaySampler(Sampler):
             pass
         self.args[i] = WorkerArgs(**{**vars(self.args[i]), "restart": self.args[i].restart + 1})
         self.actors[i] = self._Remote.options(runtime_env=self._runtime_env).remote(**vars(self.args[i]))
-        self.ray.get(self.actors[i].reseed.remote(self.reseed_key), timeout=300)
+        self._get(self.actors[i].reseed.remote(self.reseed_key), 300, "reseed after restart")
 
     def reseed(self, key: int) -> None:
         self.reseed_key = key
         futs = [a.reseed.remote(key) for a in self.actors]
         for i, f in enumerate(futs):
             try:
-                self.ray.get(f, timeout=self.timeout_s)
+                self._get(f, self.timeout_s, "reseed")
             except (self.ray.exceptions.RayActorError, self.ray.exceptions.GetTimeoutError) as exc:
                 self._replace(i, type(exc).__name__)
 
@@ -534,7 +570,7 @@ class RaySampler(Sampler):
         for i, f in enumerate(futs):
             while True:
                 try:
-                    out.append(self.ray.get(f, timeout=self.timeout_s))
+                    out.append(self._get(f, self.timeout_s, "sample"))
                     break
                 except (self.ray.exceptions.RayActorError, self.ray.exceptions.GetTimeoutError) as exc:
                     self._replace(i, type(exc).__name__)

@@ -1,0 +1,210 @@
+"""Bad input through the real CLI: one clear line and a non-zero exit, nothing lost, nothing hung.
+
+Each case is one of issue 13's audit findings; `test_bad_inputs_one_line` counts them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dishctl.cli import app
+from dishctl.rl.config import ToyEnvConfig
+from dishctl.rl.envs import EnvSpec
+from dishctl.rl.sampler import LocalSampler, WorkerArgs, WorkerFailure
+from dishctl.store import ArtifactKey, ArtifactStore
+
+REPO = Path(__file__).resolve().parent.parent
+SMOKE = str(REPO / "configs" / "smoke.yaml")
+runner = CliRunner()
+
+
+def _lines(result) -> list[str]:
+    text = result.stderr if result.stderr else result.output
+    return [ln for ln in text.splitlines() if ln.strip()]
+
+
+def _bad_inputs(tmp: Path) -> list[tuple[list[str], str, int]]:
+    """(argv, text the one line must contain, exit code): every case stops before any simulation."""
+    binary = tmp / "binary.yaml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    empty = tmp / "empty.yaml"
+    empty.write_text("")
+    afile = tmp / "afile"
+    afile.write_text("not a folder")
+    root = ["--artifacts", str(tmp / "a")]
+    s = ["--config", SMOKE, *root]
+    return [
+        (["collect-rollouts", "--config", str(binary), *root], "not a text YAML file", 2),
+        (["collect-rollouts", "--config", str(empty), *root], "config file is empty", 2),
+        (["collect-rollouts", "--config", str(tmp), *root], "is a folder", 2),
+        (["pipeline", *s, "-L", "99"], "field 'iterations'", 2),
+        (["imitate", *s, "--set", "imitate.ppo.reward_max=.nan"], "field 'imitate.ppo.reward_max'", 2),
+        (["collect-rollouts", *s, "--set", "collect.episode_seconds=.inf"], "field 'collect.episode_seconds'", 2),
+        (["navigate", *s, "--set", "navigate.crash_penalty=.inf"], "field 'navigate.crash_penalty'", 2),
+        (["navigate", *s, "--set", "evaluate.planner.u_bound=1e400"], "field 'evaluate.planner.u_bound'", 2),
+        (["collect-rollouts", "--config", SMOKE, "--artifacts", str(afile)], "is a file, not a folder", 2),
+        (["artifacts", "ls", "--artifacts", str(afile)], "is a file, not a folder", 2),
+        (["navigate", *s, "--run", "paper", "--map", "bugtrap.yaml"], "dishctl imitate --run paper --iter 1", 2),
+        (["fit-latent", *s], "dishctl collect-rollouts --run smoke --iter 1", 2),
+        (["navigate", *s, "--map", "nope"], "nope", 2),
+        (["artifacts", "show", "x/iter-1/imitate", *root], "not found", 2),
+    ] + ([(["fit-latent", *s, "--device", "cuda"], "--device cuda", 2)] if not torch.cuda.is_available() else [])
+
+
+def test_bad_inputs_one_line(tmp_path):
+    cases = _bad_inputs(tmp_path)
+    clear = 0
+    for argv, needle, code in cases:
+        t0 = time.perf_counter()
+        result = runner.invoke(app, argv)
+        lines = _lines(result)
+        assert result.exit_code == code, (argv, result.output)
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.output, (argv, lines)
+        assert time.perf_counter() - t0 < 30, argv  # refused before any simulation
+        clear += 1
+    assert clear == len(cases) >= 14
+
+
+def test_video_extra_checked_before_simulation(tmp_path):
+    try:
+        import imageio.v2  # noqa: F401
+        import imageio_ffmpeg  # noqa: F401
+        pytest.skip("the video extra is installed")
+    except ImportError:
+        pass
+    t0 = time.perf_counter()
+    result = runner.invoke(app, ["navigate", "--config", SMOKE, "--artifacts", str(tmp_path), "--video", "x.mp4"])
+    assert result.exit_code == 3 and "imageio" in _lines(result)[0] and len(_lines(result)) == 1
+    assert time.perf_counter() - t0 < 10
+
+
+def test_frozen_reference_survives_a_mistyped_map(tmp_path):
+    """The audit's first case: `navigate --run reference --map bugtrap.yaml` replaced the shipped result."""
+    src = REPO / "artifacts" / "reference"
+    dst = tmp_path / "reference"
+    for name in ("imitate", "fit-latent-dish", "navigate-bugtrap-particle-dish"):
+        shutil.copytree(src / "iter-1" / name, dst / "iter-1" / name)
+    shutil.copy(src / "FROZEN", dst / "FROZEN")
+    manifest = (dst / "iter-1/navigate-bugtrap-particle-dish/manifest.json").read_bytes()
+    result = runner.invoke(app, ["navigate", "--run", "reference", "--iter", "1", "--map", "bugtrap.yaml",
+                                 "--artifacts", str(tmp_path)])
+    lines = _lines(result)
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert "frozen run 'reference'" in lines[0] and "reference/iter-1/navigate-bugtrap-particle-dish" in lines[0]
+    assert "navigate.map" not in lines[0]  # 'bugtrap.yaml' and 'bugtrap' are the same map
+    assert (dst / "iter-1/navigate-bugtrap-particle-dish/manifest.json").read_bytes() == manifest
+    assert not list(dst.glob("iter-1/.replaced*")) and not list(dst.rglob(".lock*"))
+
+
+def test_ls_keeps_ids_whole_at_80_columns_and_has_json(tmp_path):
+    store = ArtifactStore(tmp_path)
+    key = ArtifactKey("reference", 1, "navigate", "cluttered-particle-dish")
+    with store.writer(key, {"a": 1}) as w:
+        (w.dir / "x").write_bytes(b"1")
+        w.metrics.update(success_rate=0.0, path_length_m=3.1, contacts=2, fell=1, extra_metric=5.0)
+    bad = store.path_of(ArtifactKey("r", 1, "imitate"))
+    bad.mkdir(parents=True)
+    (bad / "manifest.json").write_text("{}")
+    env = {"COLUMNS": "80"}
+    result = runner.invoke(app, ["artifacts", "ls", "--artifacts", str(tmp_path)], env=env)
+    assert result.exit_code == 0, result.output
+    assert key.id in result.output and "corrupt" in result.output
+    assert max(len(ln) for ln in result.output.splitlines()) <= 80
+    js = runner.invoke(app, ["artifacts", "ls", "--json", "--artifacts", str(tmp_path)])
+    rows = {r["id"]: r for r in json.loads(js.stdout)}
+    assert rows[key.id]["status"] == "complete" and rows[key.id]["metrics"]["contacts"] == 2
+    assert rows["r/iter-1/imitate"]["status"] == "corrupt"
+    assert runner.invoke(app, ["artifacts", "verify", "--artifacts", str(tmp_path)]).exit_code == 1
+
+
+def test_gc_and_freeze_commands(tmp_path):
+    store = ArtifactStore(tmp_path)
+    key = ArtifactKey("r", 1, "imitate")
+    for v in (1, 2):
+        with store.writer(key, {"v": v}) as w:
+            (w.dir / "x").write_bytes(b"%d" % v)
+    assert runner.invoke(app, ["artifacts", "freeze", "r", "--artifacts", str(tmp_path)]).exit_code == 0
+    assert store.is_frozen("r")
+    dry = runner.invoke(app, ["artifacts", "gc", "--dry-run", "--artifacts", str(tmp_path)])
+    assert dry.exit_code == 0 and "1 replaced artifacts" in dry.output and store.replaced()
+    assert runner.invoke(app, ["artifacts", "gc", "--artifacts", str(tmp_path)]).exit_code == 0
+    assert not store.replaced() and store.get(key.id)
+
+
+def test_pybullet_noise_is_captured_and_shown_with_verbose(tmp_path):
+    """A stage's C-level output (pybullet banner, b3Warning/urdfdom) never reaches the terminal."""
+    code = ("import sys; from dishctl import cli\n"
+            "sys.argv = ['dishctl'] + sys.argv[1:]\n"
+            "cli.app()\n")
+    args = ["play", "--episodes", "1", "--seconds", "0.1", "--artifacts", str(tmp_path)]
+    quiet = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert quiet.returncode == 0, quiet.stderr
+    both = quiet.stdout + quiet.stderr
+    assert "survived" in quiet.stdout and "b3Warning" not in both and "urdfdom" not in both
+    assert "pybullet build time" not in both
+    loud = subprocess.run([sys.executable, "-c", code, "--verbose", *args], capture_output=True, text=True, cwd=REPO,
+                          timeout=120)
+    assert loud.returncode == 0 and "b3Warning" in loud.stdout + loud.stderr
+
+
+# ---------------------------------------------------------------------- workers fail fast
+def _collect(tmp_path: Path, *extra: str, timeout: float = 150) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "dishctl.cli", "collect-rollouts", "--config", SMOKE,
+                          "--artifacts", str(tmp_path), "--set", "collect.workers=2", *extra],
+                         capture_output=True, text=True, cwd=REPO, timeout=timeout)
+    return res, time.perf_counter() - t0
+
+
+def test_collect_worker_error_is_raised_once_not_restarted(tmp_path):
+    res, secs = _collect(tmp_path, "--policy", "deepmimic:nope")
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and "deepmimic:nope" in lines[0], res.stderr
+    assert "Traceback" not in res.stderr + res.stdout and secs < 120
+
+
+def test_collect_with_a_truncated_policy_fails_once(tmp_path):
+    """latest.pt truncated *before* its manifest was written (so the digest matches): the worker's
+    load error reaches the parent once; truncated after, the digest check refuses it at once."""
+    store = ArtifactStore(tmp_path)
+    with store.writer(ArtifactKey("smoke", 1, "imitate"), {"x": 1}) as w:
+        torch.save({"w": torch.ones(1000)}, w.dir / "latest.pt")
+        data = (w.dir / "latest.pt").read_bytes()
+        (w.dir / "latest.pt").write_bytes(data[: len(data) // 2])
+    res, secs = _collect(tmp_path)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and "latest.pt" in lines[0], res.stderr
+    assert secs < 120
+    p = store.path_of(ArtifactKey("smoke", 1, "imitate")) / "latest.pt"
+    p.write_bytes(p.read_bytes()[:-10])
+    res, _ = _collect(tmp_path)
+    assert res.returncode == 2 and "size" in res.stderr and "latest.pt" in res.stderr
+
+
+def test_sampler_worker_that_cannot_start_fails_fast():
+    args = [WorkerArgs(EnvSpec("nope", {}), 2, i, 7, [-1.0, 0.0, 1.0], [0, 1, 2]) for i in range(2)]
+    t0 = time.perf_counter()
+    with pytest.raises(WorkerFailure, match="could not start: imitate.env_kind: unknown environment kind 'nope'") as exc:
+        LocalSampler(args, timeout_s=30, max_restarts=20).close()
+    assert "\n" not in str(exc.value) and "Traceback" in (exc.value.detail or "")
+    assert time.perf_counter() - t0 < 60
+
+
+def test_sampler_deterministic_error_raised_once_not_restarted():
+    spec = EnvSpec("toy", ToyEnvConfig(n_s=8).model_dump())
+    bad = {"layers": [], "s_mean": 0.0, "s_std": 1.0, "a_mean": None, "a_std": None, "noise": 0.1, "rate": 0.5}
+    with LocalSampler([WorkerArgs(spec, 1, 0, 7, [-1.0, 0.0, 1.0], [0, 1, 2])], timeout_s=30) as local:
+        local.reseed(0)
+        with pytest.raises(WorkerFailure, match="sampler worker 0 raised") as exc:
+            local.sample(bad, 5)
+        assert local.restarts == 0 and "\n" not in str(exc.value)

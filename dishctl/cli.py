@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -198,18 +199,18 @@ class RichProgress:
         self.tasks: dict[str, Any] = {}
 
     def __enter__(self) -> "RichProgress":
-        self.bar.__enter__()
-        return self
+        return self  # the bar starts with its first task: a stage that is up to date prints no empty bar
 
     def __exit__(self, *a: Any) -> None:
-        if not self.tasks:  # nothing was shown: leave no blank line before the result or error
-            self.bar.live.transient = True
-        self.bar.__exit__(*a)
+        if self.tasks:
+            self.bar.__exit__(*a)
 
     def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:
         desc = description or "working"
         text = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
         if desc not in self.tasks:
+            if not self.tasks:
+                self.bar.__enter__()
             self.tasks[desc] = self.bar.add_task(desc, total=total, info=text)
         self.bar.update(self.tasks[desc], completed=done, total=total, info=text)
 
@@ -424,21 +425,29 @@ def artifacts_ls(
         if as_json:
             sys.stdout.write(json.dumps(rows, indent=2, default=str) + "\n")
             return
-        t = Table(title=f"artifacts in {store.root}")
-        t.add_column("id", no_wrap=True)  # ids are what users copy: never cut
+        frozen = sorted({r["id"].split("/")[0] for r in rows if r["frozen"]})
+        title = f"artifacts in {store.root}" + (f" (frozen: {', '.join(frozen)})" if frozen else "")
+        t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False)
+        id_w = max([len(r["id"]) for r in rows] + [2])
+        # ids are what users copy: never cut; on a narrow terminal the time and hash columns go
+        # (`artifacts show` and --json have them) before an id would be shortened
+        wide = out.width >= id_w + 8 + 16 + 8 + 12 + 20
+        t.add_column("id", no_wrap=True, min_width=id_w)
         t.add_column("status", no_wrap=True)
-        t.add_column("finished", overflow="fold", max_width=20)
-        t.add_column("config", no_wrap=True, max_width=10)
+        if wide:
+            t.add_column("finished", no_wrap=True)
+            t.add_column("config", no_wrap=True)
         t.add_column("metrics", overflow="fold", ratio=1)
         colour = {"complete": "green", "partial": "yellow", "corrupt": "red"}
         for r in rows:
-            status = f"[{colour[r['status']]}]{r['status']}[/]" + (" (frozen)" if r["frozen"] else "")
+            status = f"[{colour[r['status']]}]{r['status']}[/]"
             if r["status"] != "complete":
-                t.add_row(r["id"], status, "", "", r.get("problem", "") or "")
+                t.add_row(r["id"], status, *(["", ""] if wide else []), r.get("problem", "") or "")
                 continue
             ms = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                            for k, v in list(_flatten(r["metrics"]).items())[:4])
-            t.add_row(r["id"], status, (r["finished"] or "")[:19], (r["config_hash"] or "")[:10], ms)
+            when = [(r["finished"] or "")[:16].replace("T", " "), (r["config_hash"] or "")[:8]] if wide else []
+            t.add_row(r["id"], status, *when, ms)
         out.print(t)
 
     _guard(go)

@@ -62,16 +62,20 @@ def constant(env, act, w: list[float], episodes: int, seconds: float, seed: int)
             s, info = env.reset(seed=seed + e, options={"task": task, "h": np.array([h]), "phase": float(phases[e])})
             P = [info["planar_pose"]]
             fell = False
+            terms: dict[str, list[float]] = {}
             for _ in range(int(round(seconds / env.dt))):
                 s, r, term, trunc, info = env.step(act(s, np.array([h])))
                 P.append(info["planar_pose"])
+                for name, v in info["reward_terms"].items():
+                    terms.setdefault(name, []).append(float(v))
+                terms.setdefault("reward", []).append(float(r))
                 if term or trunc:
                     fell = bool(info["fell"])
                     break
             P = np.asarray(P)
             rows.append({"h": h, "survived": (not fell) and (len(P) - 1) * env.dt >= seconds - 1e-6,
                          "seconds": (len(P) - 1) * env.dt, "yaw_dps": _yaw_rate(P[:-30] if fell else P, env.dt),
-                         "speed": _path_speed(P, env.dt)})
+                         "speed": _path_speed(P, env.dt), "terms": {k: float(np.mean(v)) for k, v in terms.items()}})
     return rows
 
 
@@ -129,16 +133,19 @@ def main() -> None:
     print(f"policy {a.policy}: {d['samples']:,} samples; {a.episodes} episodes x {a.seconds:.0f} s, mean action")
     const = constant(env, pol.act, w, a.episodes, a.seconds, a.seed)
     out: dict = {"policy": str(a.policy), "samples": int(d["samples"]), "constant": {}}
-    print(f"| h | yaw rate deg/s (mean +- std) | speed m/s | survived {a.seconds:.0f} s |")
-    print("|---|---|---|---|")
+    print(f"| h | yaw rate deg/s (mean +- std) | speed m/s | survived {a.seconds:.0f} s | "
+          "reward / root / pose / vel / ee / com per step (task clip, synced) |")
+    print("|---|---|---|---|---|")
     for h in COMMANDS:
         rs = [r for r in const if r["h"] == h]
         y = np.array([r["yaw_dps"] for r in rs])
         sp = np.array([r["speed"] for r in rs])
         surv = sum(r["survived"] for r in rs)
+        tm = {k: float(np.mean([r["terms"][k] for r in rs])) for k in ("reward", "root", "pose", "vel", "ee", "com")}
         out["constant"][str(h)] = {"yaw_dps": float(np.nanmean(y)), "yaw_std": float(np.nanstd(y)),
-                                   "speed": float(np.mean(sp)), "survived": surv, "episodes": len(rs)}
-        print(f"| {h:+.0f} | {np.nanmean(y):+.1f} +- {np.nanstd(y):.1f} | {np.mean(sp):.2f} | {surv}/{len(rs)} |")
+                                   "speed": float(np.mean(sp)), "survived": surv, "episodes": len(rs), "terms": tm}
+        print(f"| {h:+.0f} | {np.nanmean(y):+.1f} +- {np.nanstd(y):.1f} | {np.mean(sp):.2f} | {surv}/{len(rs)} | "
+              + " / ".join(f"{tm[k]:.3f}" for k in ("reward", "root", "pose", "vel", "ee", "com")) + " |")
     rows, stretches = switching(env, pol.act, w, a.episodes, a.seconds, a.seed, every, a.continuous)
     surv = sum(r["survived"] for r in rows)
     H = np.array([s[0] for s in stretches])

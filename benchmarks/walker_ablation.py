@@ -68,9 +68,12 @@ def log_of(name: str, root: Path) -> Path | None:
     return None
 
 
-def table(names: list[str], root: Path) -> str:
-    out = ["| variant | what | samples | samples/s | reward/step L / S / R (last 10%) | episode s L / S / R | "
-           "eval yaw deg/s at h=-1 / 0 / +1 (last 3) | eval speed m/s L / S / R |",
+def table(names: list[str], root: Path, at_samples: float | None = None) -> str:
+    """One row per variant; with at_samples, every figure is taken at that sample count instead
+    of at the end (equal samples rather than equal wall time: the load of the machine varied)."""
+    where = "last 10%" if at_samples is None else f"at {at_samples / 1e6:.2f}M samples"
+    out = [f"| variant | what | samples | samples/s | reward/step L / S / R ({where}) | episode s L / S / R | "
+           "eval yaw deg/s at h=-1 / 0 / +1 (last 3 evals) | eval speed m/s L / S / R |",
            "|---|---|---|---|---|---|---|---|"]
     for n in names:
         p = log_of(n, root)
@@ -78,6 +81,9 @@ def table(names: list[str], root: Path) -> str:
             out.append(f"| {n} | {VARIANTS[n][0]} | not run | | | | | |")
             continue
         rows = list(csv.DictReader(open(p)))
+        sps = _f(rows[-1], "samples") / _f(rows[-1], "wall_s")
+        if at_samples is not None:
+            rows = [r for r in rows if _f(r, "samples") <= at_samples]
         total = _f(rows[-1], "samples")
         tail = [r for r in rows if _f(r, "samples") >= 0.9 * total]
         evals = [r for r in rows if r.get("eval_yaw_dps_t0", "") not in ("",)][-3:]
@@ -85,7 +91,6 @@ def table(names: list[str], root: Path) -> str:
         eps = " / ".join(f"{_mean([_f(r, f'ep_len_s_t{t}') for r in tail]):.1f}" for t in range(3))
         yaw = " / ".join(f"{_mean([_f(r, f'eval_yaw_dps_t{t}') for r in evals]):+.1f}" for t in range(3))
         spd = " / ".join(f"{_mean([_f(r, f'eval_speed_t{t}') for r in evals]):.2f}" for t in range(3))
-        sps = total / _f(rows[-1], "wall_s")
         out.append(f"| {n} | {VARIANTS[n][0]} | {total / 1e6:.2f}M | {sps:.0f} | {rps} | {eps} | {yaw} | {spd} |")
     return "\n".join(out)
 
@@ -103,6 +108,11 @@ def main() -> None:
             rc = run_variant(n, a.minutes, a.config)
             print(f"variant {n}: exit {rc}", flush=True)
     print(table(a.variants, Path(a.artifacts)))
+    done = [log_of(n, Path(a.artifacts)) for n in a.variants]
+    if all(done) and len(done) > 1:
+        n_min = min(_f(list(csv.DictReader(open(p)))[-1], "samples") for p in done)
+        print()
+        print(table(a.variants, Path(a.artifacts), at_samples=n_min))
 
 
 if __name__ == "__main__":

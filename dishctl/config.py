@@ -9,6 +9,7 @@ YAML layout (every section optional; defaults are the paper's values)::
     device: cpu             # torch device of every learning computation: cpu | cuda | auto
     env:        {...}       # dishctl.sim.config.EnvConfig
     imitate:    {...}       # dishctl.rl.config.ImitateConfig (ppo, sampler, network, ...)
+    command_planner: {...}  # dishctl.planning.config.CommandPlannerConfig (h inside imitate at l >= 2)
     collect:    {...}       # dishctl.latent.config.CollectConfig
     fit_latent: {...}       # dishctl.latent.config.FitLatentConfig (apiae, baseline, ...)
     evaluate:   {...}       # dishctl.planning.config.EvaluateConfig (planner, controller)
@@ -28,7 +29,7 @@ from pydantic import Field
 from dishctl._base import StrictModel
 from dishctl.configio import load_config
 from dishctl.latent.config import CollectConfig, FitLatentConfig
-from dishctl.planning.config import EvaluateConfig, NavigateConfig
+from dishctl.planning.config import CommandPlannerConfig, EvaluateConfig, NavigateConfig
 from dishctl.rl.config import ImitateConfig
 from dishctl.sim.config import EnvConfig
 
@@ -54,6 +55,8 @@ class RunConfig(StrictModel):
     device: Literal["cpu", "cuda", "auto"] = Field("cpu", description="Torch device for learning and planning.")
     env: EnvConfig = Field(default_factory=EnvConfig, description="The humanoid imitation environment.")
     imitate: ImitateConfig = Field(default_factory=ImitateConfig, description="Low-level policy training (PPO).")
+    command_planner: CommandPlannerConfig = Field(default_factory=CommandPlannerConfig,
+                                                  description="The l-1 planner commanding h inside imitate at l >= 2.")
     collect: CollectConfig = Field(default_factory=CollectConfig, description="Rollout collection under random h.")
     fit_latent: FitLatentConfig = Field(default_factory=FitLatentConfig, description="Internal-model fitting.")
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig, description="Trajectory-following evaluation.")

@@ -1,9 +1,12 @@
 """`dishctl evaluate`: trajectory following with the hierarchical controller (Table Comp1 / Comp2).
 
-Reads: <run>/iter-<l>/imitate (the low-level policy pi(a|s,h)), and <run>/iter-<l>/fit-latent-<m>
-for every model m of `evaluate.models` that exists (the others are skipped and listed).
+Reads: for every iteration i of `evaluate.iterations` (default 1..l): <run>/iter-<i>/imitate (the
+low-level policy pi(a|s,h) of that iteration) and <run>/iter-<i>/fit-latent-<m> for every model m
+of `evaluate.models` that exists (the others are skipped and listed). Each (model, iteration) is a
+row, driving its own iteration's policy: DISH (i = 1) and DISH+ (i = 2) side by side, next to the
+paper's values.
 Writes: <run>/iter-<l>/evaluate/ with comp1.csv, comp2.csv, episodes.csv, metrics.json and
-paths_<model>_<task>.png; the manifest metrics hold Table Comp1.
+paths_<model>_iter<i>_<task>.png; the manifest metrics hold Table Comp1 keyed '<model>/iter-<i>'.
 """
 
 from __future__ import annotations
@@ -14,9 +17,9 @@ from typing import Any
 
 import torch
 
-from dishctl.errors import ArtifactError
+from dishctl.errors import ArtifactError, ConfigError
 from dishctl.planning.config import EvaluateConfig
-from dishctl.planning.evaluate import METRICS, fmt_cell, humanoid_following, write_report
+from dishctl.planning.evaluate import METRICS, fmt_cell, humanoid_following, row_label, write_report
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore
 from stages._common import StageResult, no_progress, reuse_or_none
 
@@ -72,17 +75,28 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
     """Rich tables of Comp1 (averaged over tasks) and Comp2 (per task)."""
     from rich.table import Table
 
-    t1 = Table(title="Table Comp1: trajectory following, RMS in metres (mean ± std over episodes; F = fell)")
+    def paper(r: dict, metrics) -> list[str]:
+        return ["F" if r.get(f"paper_{m}") is None else f"{r[f'paper_{m}']:.4f}" for m in metrics]
+
+    t1 = Table(title="Table Comp1: trajectory following, RMS in metres (mean ± std over episodes; F = fell), "
+                     "each row above the paper's value")
     t1.add_column("model", no_wrap=True)
+    t1.add_column("L", justify="right")
     for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
         t1.add_column(m, justify="right", no_wrap=True)
     for r in comp1:
-        t1.add_row(r["model"], *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}")
-    t2 = Table(title="Table Comp2: per task")
-    for c in ("model", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
+        it = r.get("iteration", 1)
+        t1.add_row(r["model"], str(it), *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}")
+        if r.get("in_paper"):
+            t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "")
+    t2 = Table(title="Table Comp2: per task (paper's value below each row)")
+    for c in ("model", "L", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
         t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True)
     for r in comp2:
-        t2.add_row(r["model"], r["task"], *[fmt_cell(r, m) for m in METRICS[1:]], f"{r['falls']}/{r['episodes']}")
+        t2.add_row(r["model"], str(r.get("iteration", 1)), r["task"], *[fmt_cell(r, m) for m in METRICS[1:]],
+                   f"{r['falls']}/{r['episodes']}")
+        if r.get("in_paper"):
+            t2.add_row("[dim]  paper[/dim]", "", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS[1:])], "")
     return t1, t2
 
 
@@ -93,22 +107,36 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     seed = cfg.stage_seed("evaluate", iteration) if hasattr(cfg, "stage_seed") else ec.seed
     ec = ec.model_copy(update={"seed": seed, "planner": ec.planner.model_copy(update={"device": device})})
 
+    its = sorted(set(ec.iterations)) if ec.iterations else list(range(1, iteration + 1))
+    if its[0] < 1 or its[-1] > iteration:
+        raise ConfigError(f"evaluate.iterations {ec.iterations}: must lie in 1..{iteration} (evaluate --iter {iteration})")
     # everything that can be wrong with the inputs fails here, before any simulation
-    act, inputs = resolve_policy(store, cfg.run, iteration, policy)
-    models, skipped = {}, {}
-    for kind in ec.models:
-        art = store.find(ArtifactKey(cfg.run, iteration, "fit-latent", kind))
-        if art is None:
-            skipped[kind] = f"no artifact {ArtifactKey(cfg.run, iteration, 'fit-latent', kind).id}"
+    models, policies, skipped, inputs = {}, {}, {}, []
+    for it in its:
+        try:  # --policy replaces this iteration's policy only
+            act, p_inputs = resolve_policy(store, cfg.run, it, policy if it == iteration else None)
+        except ArtifactError:
+            if it == iteration:
+                raise
+            skipped.update({row_label(k, it): f"no artifact {ArtifactKey(cfg.run, it, 'imitate').id}" for k in ec.models})
             continue
-        models[kind] = load_internal_model(art, kind, device)
-        inputs.append(art)
+        found = []
+        for kind in ec.models:
+            art = store.find(ArtifactKey(cfg.run, it, "fit-latent", kind))
+            if art is None:
+                skipped[row_label(kind, it)] = f"no artifact {ArtifactKey(cfg.run, it, 'fit-latent', kind).id}"
+                continue
+            models[(kind, it)], policies[(kind, it)] = load_internal_model(art, kind, device), act
+            found.append(art)
+        if found:
+            inputs += p_inputs + found
     if not models:
         raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
-                            f"{cfg.run}/iter-{iteration} ({'; '.join(skipped.values())})")
+                            f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
 
     key = ArtifactKey(cfg.run, iteration, "evaluate")
-    stage_cfg = {"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"), "policy": policy}
+    stage_cfg = {"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"), "policy": policy,
+                 "iterations": its}
     done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:
         m = json.loads(done.artifact.file("metrics.json").read_text())
@@ -118,15 +146,17 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
         env, _ = make_env(cfg, ec.episode_s)
         try:
-            report = humanoid_following(models, env, act, ec,
+            report = humanoid_following(models, env, policies, ec,
                                         progress=lambda d, t, desc: progress(d, t, "evaluate", episode=desc))
         finally:
             env.close()
         report.skipped.update(skipped)
         write_report(report, w.dir, plots=ec.plots)
         w.metrics.update(
-            comp1={r["model"]: {m: (None if (m in ("ref_true", "plan_true") and r["fell"]) else r[m]) for m in METRICS}
-                   | {"falls": r["falls"], "episodes": r["episodes"]} for r in report.comp1()},
+            comp1={row_label(r["model"], r["iteration"]):
+                   {m: (None if (m in ("ref_true", "plan_true") and r["fell"]) else r[m]) for m in METRICS}
+                   | {"falls": r["falls"], "episodes": r["episodes"]}
+                   | {f"paper_{m}": r[f"paper_{m}"] for m in METRICS if r["in_paper"]} for r in report.comp1()},
             skipped=skipped,
         )
     t1, t2 = comp_tables(report.comp1(), report.comp2())

@@ -1,6 +1,9 @@
 """`dishctl imitate`: train pi(a|s,h) with multi-task PPO (paper Sec. 3.3) into an artifact.
 
-Reads: optionally the imitate artifact named by --init (or 'deepmimic:<name>').
+Reads: iteration 1: optionally the imitate artifact named by --init (or 'deepmimic:<name>').
+       iteration l >= 2: <run>/iter-<l-1>/imitate (the warm start, unless --init names another) and
+       <run>/iter-<l-1>/fit-latent-<command_planner.model> (the internal model whose planner commands
+       h inside every sampling worker, following each task's reference root path; paper Alg. 2).
 Writes: <run>/iter-<l>/imitate/ with latest.pt (checkpoint), ckpt_*.pt, train_log.csv.
 An interrupted run keeps its partial folder; rerunning resumes from its last checkpoint.
 """
@@ -12,6 +15,7 @@ import shutil
 from typing import Any
 
 from dishctl.errors import ConfigError
+from dishctl.planning.commander import CommandPlannerSpec
 from dishctl.rl.config import ImitateConfig
 from dishctl.rl.train import DEEPMIMIC_PREFIX, train
 from dishctl.store import ArtifactKey, ArtifactStore
@@ -40,6 +44,17 @@ def _imitate_config(cfg: Any, iteration: int, backend: str | None, ray_address: 
                                                                for k, v in update.items()}})
 
 
+def _command_planner(cfg: Any, store: ArtifactStore, iteration: int):
+    """(spec for the sampling workers, its config, the l-1 model artifact) at iteration >= 2."""
+    from dishctl.planning.config import CommandPlannerConfig
+    from stages.evaluate import load_internal_model, model_file
+
+    cp = getattr(cfg, "command_planner", None) or CommandPlannerConfig()
+    m_art = store.get(ArtifactKey(cfg.run, iteration - 1, "fit-latent", cp.model), stage="fit-latent")
+    load_internal_model(m_art, cp.model, "cpu")  # a wrong or corrupt model fails here, not in a worker
+    return CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id), cp, m_art
+
+
 def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
         init: str | None = None, resume: bool = True, backend: str | None = None,
         ray_address: str | None = None) -> StageResult:
@@ -49,14 +64,21 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     inputs = []
     init_path = None
     if init is None:
-        init = ic.init
+        # from l = 2 on the policy of iteration l-1 is the warm start (imitate.init is iteration 1's)
+        init = ic.init if iteration == 1 else ArtifactKey(cfg.run, iteration - 1, "imitate").id
     if init is not None and not init.startswith(DEEPMIMIC_PREFIX):
         art = store.get(init, stage="imitate")
         inputs.append(art)
         init_path = art.file("latest.pt")
+    planner_spec, cp = None, None
+    if iteration >= 2:
+        planner_spec, cp, m_art = _command_planner(cfg, store, iteration)
+        inputs.append(m_art)
     # total_samples and max_wall_s are left out of the identity: asking for more continues the same run
     stage_cfg = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
                  "env": env_cfg.model_dump(mode="json") if env_cfg is not None else None, "init": init}
+    if cp is not None:
+        stage_cfg["command_planner"] = cp.model_dump(mode="json")
     done = store.up_to_date(key, stage_cfg, inputs) if not force else None
     if done is not None and int(done.metrics.get("samples", 0)) >= ic.total_samples:
         return StageResult(done, up_to_date=True)
@@ -64,11 +86,19 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
         if done is not None and resume and not (w.dir / "latest.pt").is_file():
             for name in done.manifest.get("files", {}):  # extend the finished run from its last checkpoint
                 shutil.copy2(done.path / name, w.dir / name)
-        res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg)
+        res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg,
+                    command_planner=planner_spec)
         row = res.last_row
         w.metrics.update(
             iterations=res.iteration, samples=res.samples, wall_s=round(res.wall_s, 1), worker_restarts=res.restarts,
             **{k: row[k] for k in row if k.startswith(("return_t", "ep_len_s_t", "reward_per_step"))
                and isinstance(row[k], float) and math.isfinite(row[k])},
         )
+        if planner_spec is not None:
+            w.metrics["plan_share_of_sampling"] = round(float(row.get("plan_s", 0.0)) / max(float(row.get("sample_s", 1.0)), 1e-9), 4)
+            w.extra["commands"] = {"source": "planner", "internal_model": planner_spec.source, "warm_start": init,
+                                   "particles": cp.planner.n_particles, "horizon": cp.planner.horizon,
+                                   "replan_hz": cp.replan_hz}
+        else:
+            w.extra["commands"] = {"source": "w^T onehot(task)", "command_weights": list(ic.command_weights)}
     return StageResult(w.artifact, summary={"lines": [f"log: {w.artifact.path / 'train_log.csv'}"]})

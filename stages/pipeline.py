@@ -3,6 +3,11 @@
     for l in 1..L:  imitate(l) -> collect-rollouts(l) -> fit-latent(l, model) for each model
     then:           evaluate(L), navigate(L, map) for each map
 
+imitate(l >= 2) warm-starts from imitate(l-1) and takes its commands h from the planner on
+fit-latent(l-1, command_planner.model), so both are its inputs: a change anywhere in iteration 1
+reruns the stages of iteration 2 that depend on it, and nothing else. evaluate(L) has one row per
+(model, iteration 1..L): DISH and DISH+ side by side.
+
 Each stage is skipped as "up to date" when its artifact exists with the same config and inputs,
 so rerunning the pipeline after an interruption resumes where it stopped. A stage that is not
 built yet stops the pipeline with its own message and a non-zero exit.

@@ -87,7 +87,7 @@ def test_following_report_tables_and_falls(tmp_path):
     rows = list(csv.DictReader(open(files["comp1.csv"])))
     assert [r["model"] for r in rows] == ["unicycle", "faller"] and rows[1]["ref_true"] == "F"
     m = json.loads(files["metrics.json"].read_text())
-    assert len(m["episodes"]) == 12 and (tmp_path / "paths_unicycle_left.png").stat().st_size > 1000
+    assert len(m["episodes"]) == 12 and (tmp_path / "paths_unicycle_iter1_left.png").stat().st_size > 1000
 
 
 def test_navigation_metrics_and_report(tmp_path):

@@ -92,13 +92,13 @@ def test_evaluate_stage_end_to_end(tmp_path):
     res = evaluate_stage.run(cfg, store, policy=POLICY)
     art = res.artifact
     assert art.id == "t/iter-1/evaluate"
-    assert {"comp1.csv", "comp2.csv", "metrics.json", "paths_dish_left.png", "paths_dish_right.png"} <= set(art.manifest["files"])
+    assert {"comp1.csv", "comp2.csv", "metrics.json", "paths_dish_iter1_left.png", "paths_dish_iter1_right.png"} <= set(art.manifest["files"])
     m = json.loads((art.path / "metrics.json").read_text())
-    assert [r["model"] for r in m["comp1"]] == ["dish"] and "shs" in m["skipped"]
+    assert [r["model"] for r in m["comp1"]] == ["dish"] and "shs/iter-1" in m["skipped"]
     assert {(r["model"], r["task"]) for r in m["comp2"]} == {("dish", "left"), ("dish", "right")}
     ep = m["episodes"][0]
     assert ep["n_plans"] == 2 and ep["plan_ref"] > 0 and ep["recon"] > 0  # 1 Hz over 1.5 s
-    assert "dish" in art.metrics["comp1"]
+    assert "dish/iter-1" in art.metrics["comp1"] and art.metrics["comp1"]["dish/iter-1"]["paper_plan_ref"] == 0.1576
     assert evaluate_stage.run(cfg, store, policy=POLICY).up_to_date
 
 

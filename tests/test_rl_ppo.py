@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dishctl.errors import NotBuiltError
+from dishctl.errors import ConfigError
 from dishctl.rl.ppo import td_lambda_returns
 from dishctl.rl.train import read_log, train
 from tests._rl_helpers import toy_config
@@ -71,7 +71,7 @@ def test_ppo_learns_toy_task_and_frozen_actor_does_not(tmp_path):
 
 
 def test_iteration_two_needs_planner(tmp_path):
-    with pytest.raises(NotBuiltError, match="planner"):
+    with pytest.raises(ConfigError, match="planner"):
         train(toy_config(iteration=2), tmp_path)
 
 

@@ -57,6 +57,10 @@ class EvaluateConfig(StrictModel):
         default_factory=lambda: ["dish", "sas", "shs", "zaz"],
         description="Internal models to evaluate; those without an artifact for the iteration are skipped and reported.",
     )
+    iterations: list[int] | None = Field(
+        None, description="DISH iterations whose (policy, internal models) are rows of the tables, each model driving its own iteration's policy "
+        "(DISH = 1, DISH+ = 2); None = every iteration 1..l that has the artifacts.",
+    )
     tasks: list[Literal["left", "straight", "right"]] = Field(
         default_factory=lambda: ["left", "straight", "right"], description="Trajectory-following tasks (reference clips)."
     )
@@ -97,3 +101,20 @@ class NavigateConfig(StrictModel):
     video: bool = Field(False, description="Render an mp4 with pybullet's headless camera.")
     num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
     video_fps: int = Field(30, gt=0, description="Video frame rate.")
+
+
+class CommandPlannerConfig(StrictModel):
+    """The planner that commands h inside PPO sampling at iteration l >= 2 (App. "Training
+    Low-level Policy"): it follows each task's reference root path for K_plan dt = 5 s with
+    r_k = -|p_ref_k - p_k|^2 on the internal model of iteration l-1, replanned at `replan_hz`."""
+
+    model: Literal["dish", "shs"] = Field("dish", description="Which iteration-(l-1) internal model plans h (a command-searching one).")
+    planner: PlannerConfig = Field(
+        default_factory=lambda: PlannerConfig(n_particles=128, n_infer=32, u_bound=1.5, n_paths_kept=0),
+        description="Planner settings inside sampling. 128 particles (not the paper's 1024): the plan-ref error on the reference paths "
+        "was measured at 1024 / 256 / 128 and 128 keeps it (benchmarks/planner_tasks.py --sampling-particles); n_infer 32 (the "
+        "training L) resampled to n_particles; h bounded to the +-1.5 the rollouts were collected with.",
+    )
+    replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
+    history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")
+    num_threads: int = Field(1, ge=1, description="torch threads of the planner inside each sampling worker (the worker is one core).")

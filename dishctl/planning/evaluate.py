@@ -16,6 +16,10 @@ replanning at 1 Hz. Per episode we measure (metres, RMS over time):
 'F' marks ref_true / plan_true of a cell in which the humanoid fell (paper: "not able to record
 the true trajectory since the agent kept falling"); the numbers of the part before the fall are
 kept in the JSON. Cells report mean and standard deviation over episodes.
+
+Rows are (model, iteration): the same kind of internal model at DISH iteration l = 1 (DISH) and
+l = 2 (DISH+), each driving its own iteration's policy, stand side by side, and every row carries
+the paper's value of that cell (`PAPER_COMP1`, `PAPER_COMP2`; None = 'F' in the paper).
 """
 
 from __future__ import annotations
@@ -37,6 +41,37 @@ from dishctl.planning.rewards import TrackingReward
 
 TASKS = {"left": 0, "straight": 1, "right": 2}
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
+
+# The paper's Table Comp1 (averages over the three tasks) and Table Comp2 (per task), metres;
+# keyed by (model, iteration); None where the paper reports F (the humanoid kept falling).
+PAPER_COMP1: dict[tuple[str, int], dict[str, float | None]] = {
+    ("dish", 1): {"recon": 0.3820, "ref_true": 0.1638, "plan_ref": 0.1576, "plan_true": 0.0930},
+    ("dish", 2): {"recon": 0.8414, "ref_true": 0.1452, "plan_ref": 0.1509, "plan_true": 0.1105},
+    ("sas", 1): {"recon": 0.1289, "ref_true": None, "plan_ref": 0.1771, "plan_true": None},
+    ("shs", 1): {"recon": 0.1393, "ref_true": 0.2226, "plan_ref": 0.1579, "plan_true": 0.2231},
+    ("zaz", 1): {"recon": 2.3351, "ref_true": None, "plan_ref": 0.2589, "plan_true": None},
+}
+PAPER_COMP2: dict[tuple[str, int, str], dict[str, float | None]] = {
+    (m, it, task): dict(zip(("ref_true", "plan_ref", "plan_true"), v))
+    for (m, it), per_task in {
+        ("dish", 1): {"left": (0.1290, 0.1364, 0.0743), "straight": (0.2073, 0.1705, 0.1073), "right": (0.1550, 0.1661, 0.0974)},
+        ("dish", 2): {"left": (0.1466, 0.1704, 0.1223), "straight": (0.1177, 0.1075, 0.1177), "right": (0.1711, 0.1747, 0.0988)},
+        ("sas", 1): {"left": (None, 0.2474, None), "straight": (None, 0.0660, None), "right": (None, 0.2178, None)},
+        ("shs", 1): {"left": (0.2525, 0.2036, 0.3167), "straight": (0.1385, 0.0561, 0.1280), "right": (0.2767, 0.2140, 0.2247)},
+        ("zaz", 1): {"left": (None, 0.2731, None), "straight": (None, 0.1994, None), "right": (None, 0.3044, None)},
+    }.items()
+    for task, v in per_task.items()
+}
+
+
+def row_key(name: str | tuple[str, int]) -> tuple[str, int]:
+    """(model, iteration) of a models-dict key: a bare name is iteration 1."""
+    return (name, 1) if isinstance(name, str) else (str(name[0]), int(name[1]))
+
+
+def row_label(model: str, iteration: int) -> str:
+    """'dish/iter-2': the key of a (model, iteration) row in metrics and file names."""
+    return f"{model}/iter-{iteration}"
 
 
 def _interp_path(t_query: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -112,6 +147,7 @@ class EpisodeMetrics:
     plan_true: float
     plan_seconds: float
     n_plans: int
+    iteration: int = 1
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -123,12 +159,13 @@ class EvaluationReport:
 
     episodes: list[EpisodeMetrics]
     skipped: dict[str, str] = field(default_factory=dict)  # model -> why it was not evaluated
-    results: dict[tuple[str, str, int], EpisodeResult] = field(default_factory=dict)
+    results: dict[tuple[str, str, int, int], EpisodeResult] = field(default_factory=dict)  # (model, task, episode, iteration)
 
-    def cell(self, model: str, task: str | None) -> dict:
-        """Mean / std / falls of every metric over the episodes of (model, task), or over all
-        tasks of the model when task is None (Table Comp1)."""
-        rows = [e for e in self.episodes if e.model == model and (task is None or e.task == task)]
+    def cell(self, model: str, task: str | None, iteration: int | None = None) -> dict:
+        """Mean / std / falls of every metric over the episodes of (model, task) (of one
+        iteration, or all), or over all tasks of the model when task is None (Table Comp1)."""
+        rows = [e for e in self.episodes if e.model == model and (task is None or e.task == task)
+                and (iteration is None or e.iteration == iteration)]
         out: dict = {"episodes": len(rows), "falls": int(sum(e.fell for e in rows))}
         for m in METRICS:
             v = np.array([getattr(e, m) for e in rows], dtype=float)
@@ -143,16 +180,32 @@ class EvaluationReport:
         return list(dict.fromkeys(e.model for e in self.episodes))
 
     @property
+    def rows(self) -> list[tuple[str, int]]:
+        """(model, iteration) of every table row, in evaluation order."""
+        return list(dict.fromkeys((e.model, e.iteration) for e in self.episodes))
+
+    @property
     def tasks(self) -> list[str]:
         return list(dict.fromkeys(e.task for e in self.episodes))
 
     def comp1(self) -> list[dict]:
-        """Table Comp1 rows: per model, averaged over the tasks."""
-        return [{"model": m, **self.cell(m, None)} for m in self.models]
+        """Table Comp1 rows: per (model, iteration), averaged over the tasks, with the paper's values."""
+        out = []
+        for m, it in self.rows:
+            paper = PAPER_COMP1.get((m, it), {})
+            out.append({"model": m, "iteration": it, **self.cell(m, None, it),
+                        **{f"paper_{k}": paper.get(k) for k in METRICS}, "in_paper": bool(paper)})
+        return out
 
     def comp2(self) -> list[dict]:
-        """Table Comp2 rows: per model and task."""
-        return [{"model": m, "task": t, **self.cell(m, t)} for m in self.models for t in self.tasks]
+        """Table Comp2 rows: per (model, iteration) and task, with the paper's values."""
+        out = []
+        for m, it in self.rows:
+            for t in self.tasks:
+                paper = PAPER_COMP2.get((m, it, t), {})
+                out.append({"model": m, "iteration": it, "task": t, **self.cell(m, t, it),
+                            **{f"paper_{k}": paper.get(k) for k in METRICS[1:]}, "in_paper": bool(paper)})
+        return out
 
 
 def fmt_cell(row: dict, metric: str) -> str:
@@ -183,25 +236,27 @@ def run_following_episode(
     return res
 
 
-def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig) -> EpisodeMetrics:
+def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig,
+                    iteration: int = 1) -> EpisodeMetrics:
     err = path_errors(res, res.reference, ref_dt, model.dt)
     # feature_u holds what the model searched (h, or the action for sas'/zaz') at each model step
     rec = reconstruction_rms(model, res.features, res.feature_u, window=cfg.recon_window, generator=torch.Generator().manual_seed(seed))
     return EpisodeMetrics(
         model=model_name, task=task, episode=episode, seed=seed, fell=res.fell, fall_time=res.fall_time,
-        duration=res.duration, recon=rec, plan_seconds=res.plan_seconds, n_plans=len(res.plans), **err,
+        duration=res.duration, recon=rec, plan_seconds=res.plan_seconds, n_plans=len(res.plans), iteration=iteration, **err,
     )  # fmt: skip
 
 
 def evaluate_following(
-    models: dict[str, InternalModel],
-    make_plant: Callable[[str, str, int], tuple[Plant, np.ndarray, float]],
+    models: dict[str | tuple[str, int], InternalModel],
+    make_plant: Callable[[str | tuple[str, int], str, int], tuple[Plant, np.ndarray, float]],
     cfg: EvaluateConfig,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> EvaluationReport:
-    """Run cfg.episodes episodes of every (model, task).
+    """Run cfg.episodes episodes of every (model, task). A key of `models` is a model name
+    (iteration 1) or (name, iteration): one table row each.
 
-    `make_plant(model_name, task, seed) -> (plant, reference (R, 2), ref_dt)` resets a plant for
+    `make_plant(model_key, task, seed) -> (plant, reference (R, 2), ref_dt)` resets a plant for
     the task at the start of an episode and gives the task's reference root path from t = 0
     (at least episode_s + K_plan dt long). Episode e of task t uses seed cfg.seed + 1000 t + e.
     """
@@ -214,11 +269,12 @@ def evaluate_following(
                 seed = cfg.seed + 1000 * TASKS[task] + e
                 plant, ref, ref_dt = make_plant(name, task, seed)
                 res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed))
-                report.episodes.append(episode_metrics(name, task, e, seed, model, res, ref_dt, cfg))
-                report.results[(name, task, e)] = res
+                m, it = row_key(name)
+                report.episodes.append(episode_metrics(m, task, e, seed, model, res, ref_dt, cfg, iteration=it))
+                report.results[(m, task, e, it)] = res
                 done += 1
                 if progress is not None:
-                    progress(done, total, f"{name}/{task}/{e}")
+                    progress(done, total, f"{row_label(m, it)}/{task}/{e}")
     return report
 
 
@@ -234,12 +290,16 @@ def write_report(report: EvaluationReport, out_dir: str | Path, plots: bool = Tr
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
             for r in rows:
-                w.writerow({k: ("F" if (k in ("ref_true", "plan_true") and r.get("fell")) else r.get(k)) for k in keys})
+                w.writerow({k: ("F" if ((k in ("ref_true", "plan_true") and r.get("fell"))
+                                        or (k.startswith("paper_") and r.get("in_paper") and r.get(k) is None))
+                                else r.get(k)) for k in keys})
         files[name] = p
 
     stat_keys = [k for m in METRICS for k in (m, m + "_std")]
-    write_csv("comp1.csv", report.comp1(), ["model", "episodes", "falls", *stat_keys])
-    write_csv("comp2.csv", report.comp2(), ["model", "task", "episodes", "falls", *stat_keys])
+    write_csv("comp1.csv", report.comp1(), ["model", "iteration", "episodes", "falls", *stat_keys,
+                                             *(f"paper_{m}" for m in METRICS)])
+    write_csv("comp2.csv", report.comp2(), ["model", "iteration", "task", "episodes", "falls", *stat_keys,
+                                             *(f"paper_{m}" for m in METRICS[1:])])
     ep_rows = [e.as_dict() for e in report.episodes]
     with (out / "episodes.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(ep_rows[0]) if ep_rows else ["model"])
@@ -250,12 +310,12 @@ def write_report(report: EvaluationReport, out_dir: str | Path, plots: bool = Tr
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
     files["metrics.json"] = out / "metrics.json"
     if plots:
-        for m in report.models:
+        for m, it in report.rows:
             for t in report.tasks:
-                eps = [(k, r) for k, r in report.results.items() if k[0] == m and k[1] == t]
+                eps = [(k, r) for k, r in report.results.items() if k[0] == m and k[1] == t and k[3] == it]
                 if eps:
-                    p = out / f"paths_{m}_{t}.png"
-                    plot_following([r for _, r in eps], p, f"{m} / {t}")
+                    p = out / f"paths_{m}_iter{it}_{t}.png"
+                    plot_following([r for _, r in eps], p, f"{m} (iteration {it}) / {t}")
                     files[p.name] = p
     return files
 
@@ -299,16 +359,17 @@ def plot_following(results: list[EpisodeResult], path: str | Path, title: str = 
 
 
 def humanoid_following(
-    models: dict[str, InternalModel],
+    models: dict[str | tuple[str, int], InternalModel],
     env,
-    policy: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | dict,
     cfg: EvaluateConfig,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> EvaluationReport:
     """`evaluate_following` on the physics humanoid: each episode resets `env` (a
     `HumanoidImitationEnv`) on the task's clip at planar pose (0, 0, 0) and a start phase drawn
     from the episode seed; the reference is that clip's root path from there. Command-searching
-    models drive pi(a|s,h) = `policy`; action-searching ones (sas', zaz') apply their actions."""
+    models drive pi(a|s,h) = `policy` (or `policy[key]`, per models key: each iteration's model
+    with its own iteration's policy); action-searching ones (sas', zaz') apply their actions."""
     from dishctl.planning.scene import HumanoidPlant, reference_path, reset_at
 
     ref_dt = 0.1
@@ -319,6 +380,7 @@ def humanoid_following(
         obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=TASKS[task], phase=phase)
         ref = reference_path(env, ref_len, ref_dt)
         control = models[name].control
-        return HumanoidPlant(env, policy if control == "h" else None, obs, info, control=control), ref, ref_dt
+        act = policy[name] if isinstance(policy, dict) else policy
+        return HumanoidPlant(env, act if control == "h" else None, obs, info, control=control), ref, ref_dt
 
     return evaluate_following(models, make_plant, cfg, progress)

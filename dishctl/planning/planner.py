@@ -156,18 +156,25 @@ class ParticlePlanner:
     def _one_pass(self, z, pose, reward, u_nom, hold: int) -> Plan:
         cfg, K, N, dt, dev, g = self.cfg, self.cfg.horizon, self.cfg.n_particles, self.dt, self.device, self.generator
         model = self.model
+        root_motion = folded_root_motion(model)
 
-        # Histories, allocated once: the resampling reorders whole rows.
-        U = torch.empty(N, K, self.n_u, device=dev)  # (N, K, n_u) controls applied
-        P = torch.empty(N, K + 1, 3, device=dev)  # (N, K+1, 3) planar pose (X, Y, yaw)
-        P[:, 0] = torch.as_tensor(np.asarray(pose, dtype=np.float32), device=dev)
-        xy = P[:, 0, :2].clone()  # (N, 2)
-        yaw = P[:, 0, 2].clone()  # (N,)
+        # Per-step values in the particle order of their step, and the resampling ancestors:
+        # the whole histories are gathered along the lineages once at the end (O(K N)) instead of
+        # reordering the histories at every resampling (O(K^2 N) copies).
+        us: list[torch.Tensor] = []  # (N, n_u) controls applied at step k
+        xys: list[torch.Tensor] = []  # (N, 2) planar position after step k
+        yaws: list[torch.Tensor] = []  # (N,) heading after step k
+        ancestors: list[torch.Tensor | None] = []  # (N,) indices taken after step k, or None
+        pose0 = torch.as_tensor(np.asarray(pose, dtype=np.float32), device=dev)
+        xy = pose0[:2].expand(N, 2)  # (N, 2)
+        yaw = pose0[2].expand(N)  # (N,)
         logw = torch.full((N,), -math.log(N), device=dev)
         ret = torch.zeros(N, device=dev)  # sum_k r_k per particle history
         ess_min, n_res = 1.0, 0
         clamp = cfg.u_bound is not None and model.control == "h"
         lo, hi = (-cfg.u_bound, cfg.u_bound) if clamp else (None, None)
+        u_rows = u_nom.unbind(0)  # K views of (n_u,)
+        draw_model_noise = bool(cfg.model_noise and model.n_noise)
 
         # cos(yaw + off) = (cos, sin, -sin, cos): the heading rotation in one kernel
         rot_off = torch.tensor([0.0, -0.5 * math.pi, 0.5 * math.pi, 0.0], device=dev)
@@ -175,20 +182,21 @@ class ParticlePlanner:
         for k in range(K):
             if k % hold == 0:
                 w = torch.randn(N, self.n_u, generator=g, device=dev).mul_(self._u_scale)  # (N, n_u)
-            u = torch.add(w, u_nom[k])
+            u = torch.add(w, u_rows[k])
             if clamp:
                 u.clamp_(lo, hi)
-            dw = torch.randn(N, model.n_noise, generator=g, device=dev) if (cfg.model_noise and model.n_noise) else None
+            dw = torch.randn(N, model.n_noise, generator=g, device=dev) if draw_model_noise else None
             z = model.step(z, u, dw)
-            m = model.root_motion(z)  # (N, 3): v_fwd, v_left, yaw_rate
-            yaw = torch.add(yaw, m[:, 2], alpha=dt)
-            rot = torch.cos(yaw[:, None] + rot_off)  # (N, 4) = (c, s, -s, c)
-            d = rot[:, :2] * m[:, 0:1]
-            d.addcmul_(rot[:, 2:], m[:, 1:2])  # R(yaw) (v_fwd, v_left)
+            m = root_motion(z)  # (N, 3): v_fwd, v_left, yaw_rate
+            v_fwd, v_left, yaw_rate = m.unbind(1)
+            yaw = torch.add(yaw, yaw_rate, alpha=dt)
+            rot = torch.cos(yaw.unsqueeze(1) + rot_off)  # (N, 4) = (c, s, -s, c)
+            d = rot[:, :2] * v_fwd.unsqueeze(1)
+            d.addcmul_(rot[:, 2:], v_left.unsqueeze(1))  # R(yaw) (v_fwd, v_left)
             xy = torch.add(xy, d, alpha=dt)
-            U[:, k] = u
-            P[:, k + 1, :2] = xy
-            P[:, k + 1, 2] = yaw
+            us.append(u)
+            xys.append(xy)
+            yaws.append(yaw)
             r = reward(k + 1, xy, yaw)  # (N,)
             ret.add_(r)
             logw = torch.add(logw, r, alpha=inv_T)
@@ -204,10 +212,25 @@ class ParticlePlanner:
                 idx = systematic_resample(logw, g)
                 # the held noise travels with its particle, so resampled blocks stay constant
                 z, xy, yaw, ret, w = z[idx], xy[idx], yaw[idx], ret[idx], w[idx]
-                U[:, : k + 1] = U[idx, : k + 1]
-                P[:, : k + 2] = P[idx, : k + 2]
+                ancestors.append(idx)
                 logw = torch.full((N,), -math.log(N), device=dev)
                 n_res += 1
+            else:
+                ancestors.append(None)
+
+        # lineage of every final particle at each step: J[k] indexes step k's particle order
+        j = torch.arange(N, device=dev)
+        J = [j] * K
+        for k in range(K - 2, -1, -1):
+            if ancestors[k] is not None:
+                j = ancestors[k][j]
+            J[k] = j
+        Jt = torch.stack(J, 1)  # (N, K)
+        U = torch.stack(us, 1).gather(0, Jt.unsqueeze(2).expand(N, K, self.n_u))  # (N, K, n_u)
+        P = torch.empty(N, K + 1, 3, device=dev)  # (N, K+1, 3) planar pose (X, Y, yaw)
+        P[:, 0] = pose0
+        P[:, 1:, :2] = torch.stack(xys, 1).gather(0, Jt.unsqueeze(2).expand(N, K, 2))
+        P[:, 1:, 2] = torch.stack(yaws, 1).gather(0, Jt)
 
         W = torch.softmax(logw, 0)  # (N,) normalised
         u_star = torch.einsum("n,nkj->kj", W, U)  # (K, n_u)
@@ -228,3 +251,32 @@ class ParticlePlanner:
             ess_min=ess_min,
             n_resample=n_res,
         )
+
+
+def folded_root_motion(model: InternalModel):
+    """`model.root_motion` as a function, with the per-call constant work done once per plan.
+
+    DishModel.root_motion decodes the 3 root-motion outputs through a (3, 128) map it rebuilds
+    on every call from the decoder's last layer, the feature std / mean and the signs (a handful
+    of small kernels; at K_plan = 50 a quarter of a 1024-particle plan). For a model with that
+    structure (`gen.l1`, `gen.l2`, `rm_index`, `rm_sign`, `x_mean`, `x_std`) the map is built
+    here once and the same operations run per step, so the values are the model's own
+    (checked on the first call; any other model keeps its own `root_motion`)."""
+    gen = getattr(model, "gen", None)
+    names = ("rm_index", "rm_sign", "x_mean", "x_std")
+    if not (hasattr(gen, "l1") and hasattr(gen, "l2") and all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
+        return model.root_motion
+    idx = model.rm_index
+    scale = model.x_std[idx] * model.rm_sign  # (3,)
+    W1, b1 = gen.l1.weight, gen.l1.bias[:, None]
+    w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
+    b2 = (gen.l2.bias[idx] * scale + model.x_mean[idx] * model.rm_sign)[:, None]  # (3, 1)
+
+    def root_motion(z: torch.Tensor) -> torch.Tensor:  # (N, n_z) -> (N, 3)
+        hid = torch.addmm(b1, W1, z.t()).tanh()  # (128, N)
+        return torch.addmm(b2, w2, hid).t()
+
+    probe = torch.zeros(2, W1.shape[1], device=W1.device)
+    if not torch.equal(root_motion(probe), model.root_motion(probe)):
+        return model.root_motion
+    return root_motion

@@ -132,6 +132,47 @@ def reference_path(env, duration: float, dt: float = 0.1) -> np.ndarray:
     return np.array([ref.planar_pose(t0 + k * dt, placement)[:2] for k in range(n)])
 
 
+class ReferencePathCache:
+    """`reference_path` for a receding-horizon planner that asks for it again and again.
+
+    The path is the env's placement P (a horizontal rigid motion, re-set at every cycle start by
+    DeepMimic's sync) applied to the clip's own unplaced root path r(t): p(t) = P r(t). r(t)
+    depends only on (clip, t), so it is cached by time and consecutive plans of a 5 s horizon
+    replanned every second compute only the newest second of it; P is applied to all points at once.
+    Equal to `reference_path` (to float round-off; tested)."""
+
+    def __init__(self, max_points: int = 4096):
+        self.max_points = int(max_points)
+        self._ref = None
+        self._pts: dict[int, tuple[float, float]] = {}
+        self.computed = 0  # reference frames evaluated (for tests and profiles)
+
+    def __call__(self, env, duration: float, dt: float = 0.1) -> np.ndarray:
+        ref = env.reference
+        if ref is not self._ref or len(self._pts) > self.max_points:
+            self._ref, self._pts = ref, {}
+        t0 = float(env.clip_time)
+        n = int(round(duration / dt)) + 1
+        out = np.empty((n, 2))
+        for k in range(n):
+            t = t0 + k * dt
+            key = int(round(t * 1e6))  # microseconds: the same instant asked from two plans
+            xy = self._pts.get(key)
+            if xy is None:
+                xy = self._pts[key] = tuple(ref.planar_pose(t, None)[:2])
+                self.computed += 1
+            out[k] = xy
+        placement = getattr(env, "_placement", None)  # see reference_path
+        if placement is None:
+            return out
+        # x -> R_y(yaw) x + offset in the world is (X, Y) -> R(yaw) (X, Y) + (ox, -oz) in the plane
+        c, s = math.cos(placement.yaw), math.sin(placement.yaw)
+        X, Y = out[:, 0].copy(), out[:, 1].copy()
+        out[:, 0] = c * X - s * Y + float(placement.offset[0])
+        out[:, 1] = s * X + c * Y - float(placement.offset[2])
+        return out
+
+
 def env_pose(env) -> np.ndarray:
     """Planar pose (X, Y, yaw) of the root link now."""
     from dishctl.sim import layout

@@ -10,6 +10,13 @@ to another task (uniformly among the others) every U(a, b) seconds (`env.switch_
 phase, reference re-placed on the character) and h follows, h = w^T onehot(t); the draws come
 from the worker's generator, so they are reproducible like everything else.
 
+Commands from a planner (DISH iteration l >= 2): with a `commander` (a
+`dishctl.planning.commander.CommandPlannerSpec`) each worker builds one receding-horizon planner
+on the iteration l-1 internal model; h of each env is planned at every reset and task switch and
+replanned at the configured rate to follow the task's reference root path (the reward stays the
+imitation reward). The planner's randomness is reseeded with the worker's, so resumed runs still
+reproduce the curve; `Segment.plan_time_s` says how much of the segment's time went to planning.
+
 Exploration is DeepMimic's: per step, with probability `rate`, a_norm = mu + noise * eps with
 eps ~ N(0, I); otherwise a_norm = mu (and the step is excluded from the actor's gradient).
 
@@ -85,6 +92,8 @@ class Segment:
     env_time_s: float
     policy_time_s: float
     wall_s: float = 0.0
+    plan_time_s: float = 0.0
+    n_plans: int = 0
 
 
 def numpy_mlp_forward(params: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
@@ -108,7 +117,7 @@ class RolloutWorker:
 
     def __init__(self, env_spec: EnvSpec, n_envs: int, worker_index: int, seed: int,
                  command_weights: list[float], tasks: list[int], restart: int = 0,
-                 switch_every_s: tuple[float, float] | None = None):
+                 switch_every_s: tuple[float, float] | None = None, commander: Any = None):
         self.env_spec = env_spec
         self.switch_every_s = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
         self.n_envs = n_envs
@@ -120,6 +129,12 @@ class RolloutWorker:
         self.envs = [make_env(env_spec) for _ in range(n_envs)]
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0, worker_index, restart]))
         self.obs: list[np.ndarray] = [None] * n_envs  # type: ignore[list-item]
+        self.info: list[dict] = [{} for _ in range(n_envs)]  # the last info of each env (the planner reads it)
+        self.commander = None
+        if commander is not None:
+            from dishctl.planning.commander import TaskPathCommander
+
+            self.commander = TaskPathCommander(commander, n_envs, float(self.envs[0].dt))
         self.task = np.zeros(n_envs, dtype=np.int64)
         self.h = np.zeros((n_envs, 1))
         self.ep_return = np.zeros(n_envs)
@@ -140,6 +155,8 @@ class RolloutWorker:
         checkpoint a function of the seed alone."""
         self.reseed_key = key
         self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, key + 1, self.worker_index, self.restart]))
+        if self.commander is not None:
+            self.commander.reseed(int(self.rng.integers(2**62)))
         if self._used:
             for env in self.envs:
                 env.close()
@@ -151,8 +168,11 @@ class RolloutWorker:
     def _reset_env(self, e: int) -> None:
         t = int(self.tasks[int(self.rng.integers(len(self.tasks)))])
         h = np.array([self.w[t]])  # iteration 1: h = w^T onehot(t)
-        obs, _ = self.envs[e].reset(seed=int(self.rng.integers(2**31 - 1)), options={"task": t, "h": h, "phase": None})
-        self.obs[e] = np.asarray(obs, dtype=np.float64)
+        obs, info = self.envs[e].reset(seed=int(self.rng.integers(2**31 - 1)), options={"task": t, "h": h, "phase": None})
+        self.obs[e], self.info[e] = np.asarray(obs, dtype=np.float64), info
+        if self.commander is not None:  # iteration >= 2: h planned from the first frame
+            h = self.commander.start(e, self.envs[e], info)
+            self.envs[e].set_command(h)
         self.task[e], self.h[e] = t, h
         self.ep_return[e], self.ep_len[e] = 0.0, 0
         self._draw_switch(e)
@@ -170,6 +190,9 @@ class RolloutWorker:
         t = int(others[int(self.rng.integers(len(others)))])
         h = np.array([self.w[t]])
         self.envs[e].switch_task(t, h)
+        if self.commander is not None:  # plan for the new task's reference at once
+            h = self.commander.task_switched(e, self.envs[e], self.info[e], self.h[e])
+            self.envs[e].set_command(h)
         self.task[e], self.h[e] = t, h
         self.switches += 1
         self._draw_switch(e)
@@ -199,6 +222,9 @@ class RolloutWorker:
         trunc_s: list[np.ndarray] = []
         episodes: list[dict] = []
         t_env = t_pol = 0.0
+        cmd = self.commander
+        if cmd is not None:
+            cmd.reset_timer()
         for k in range(T):
             tp = time.perf_counter()
             for e in np.flatnonzero(self.ep_len >= self.next_switch):
@@ -233,14 +259,20 @@ class RolloutWorker:
                                      "fell": bool(terminated)})
                     self._reset_env(e)
                 else:
-                    self.obs[e] = np.asarray(obs, dtype=np.float64)
+                    self.obs[e], self.info[e] = np.asarray(obs, dtype=np.float64), info
+                    if cmd is not None:
+                        h_new = cmd.after_step(e, self.envs[e], info, self.h[e])
+                        if h_new is not None:
+                            self.envs[e].set_command(h_new)
+                            self.h[e] = h_new
+        plan_s, n_plans = (cmd.plan_s, cmd.n_plans) if cmd is not None else (0.0, 0)
         return Segment(
             s=s, h=h, task=task, a_norm=a_norm, logp=logp, exp=exp, r=r, terminated=term, truncated=trunc,
             trunc_idx=np.asarray(trunc_idx, dtype=np.int64).reshape(-1, 2),
             trunc_s=np.asarray(trunc_s, dtype=np.float32).reshape(-1, n_s),
             s_last=np.stack(self.obs).astype(np.float32), episodes=episodes,
             worker=self.worker_index, restart=self.restart, env_time_s=t_env, policy_time_s=t_pol,
-            wall_s=time.perf_counter() - t_start,
+            wall_s=time.perf_counter() - t_start, plan_time_s=plan_s, n_plans=n_plans,
         )
 
     def close(self) -> None:
@@ -258,6 +290,7 @@ class WorkerArgs:
     tasks: list[int]
     restart: int = 0
     switch_every_s: tuple[float, float] | None = None
+    commander: Any = None  # dishctl.planning.commander.CommandPlannerSpec: h from the l-1 planner
 
 
 class Sampler:
@@ -589,10 +622,12 @@ class RaySampler(Sampler):
 def make_sampler(backend: str, env_spec: EnvSpec, n_workers: int, envs_per_worker: int, seed: int,
                  command_weights: list[float], tasks: list[int], ray_address: str | None = None,
                  timeout_s: float = 600.0, max_restarts: int = 20,
-                 switch_every_s: tuple[float, float] | None = None) -> Sampler:
-    """Build the sampler of `backend` ('inline' | 'local' | 'ray') with `n_workers` workers."""
+                 switch_every_s: tuple[float, float] | None = None, commander: Any = None) -> Sampler:
+    """Build the sampler of `backend` ('inline' | 'local' | 'ray') with `n_workers` workers;
+    `commander` (a CommandPlannerSpec): every worker plans h with it (iteration l >= 2)."""
     sw = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
-    args = [WorkerArgs(env_spec, envs_per_worker, i, seed, list(command_weights), list(tasks), switch_every_s=sw)
+    args = [WorkerArgs(env_spec, envs_per_worker, i, seed, list(command_weights), list(tasks), switch_every_s=sw,
+                       commander=commander)
             for i in range(n_workers)]
     if backend == "inline":
         return InlineSampler(args)

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from dishctl.errors import ArtifactError, ConfigError, NotBuiltError
+from dishctl.errors import ArtifactError, ConfigError
 from dishctl.rl import checkpoint as ckpt
 from dishctl.rl.config import ImitateConfig
 from dishctl.rl.envs import EnvFacts, EnvSpec, env_facts
@@ -36,7 +36,7 @@ LOG_NAME = "train_log.csv"
 DEEPMIMIC_PREFIX = "deepmimic:"
 
 # columns that depend on the machine's speed, not on the learning (left out of curve comparisons)
-TIMING_COLUMNS = ("wall_s", "samples_per_s", "iter_s", "sample_s", "update_s", "env_step_s", "restarts")
+TIMING_COLUMNS = ("wall_s", "samples_per_s", "iter_s", "sample_s", "update_s", "env_step_s", "plan_s", "restarts")
 
 
 def log_columns(n_tasks: int) -> list[str]:
@@ -210,19 +210,20 @@ def read_log(path: str | Path) -> list[dict[str, float]]:
 
 def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = None, resume: bool = False,
           progress: Callable[..., None] | None = None, env_config: Any = None,
-          stop_after_iterations: int | None = None) -> TrainResult:
+          stop_after_iterations: int | None = None, command_planner: Any = None) -> TrainResult:
     """Multi-task PPO of pi(a|s,h) (paper Alg. 2 line 'train the policy', iteration l = config.iteration).
 
     init: 'deepmimic:humanoid3d_walk' or an imitate checkpoint path (ignored when resuming from an
     existing latest.pt). progress(done_samples, total_samples, description, **info) is called after
     every iteration. stop_after_iterations: return (after checkpointing) once that many iterations
-    ran in this call, as an interruption would (tests)."""
-    if config.iteration >= 2:
-        raise NotBuiltError(
-            f"imitate --iter {config.iteration}: at iteration >= 2 the commands h must come from the planner of "
-            f"iteration {config.iteration - 1}'s internal model following each task's reference root path; "
-            "running that planner inside the sampling workers is not built yet (dishctl.rl.sampler only "
-            "implements iteration 1's h = w^T onehot(t))")
+    ran in this call, as an interruption would (tests).
+    command_planner: a `dishctl.planning.commander.CommandPlannerSpec` (required at iteration >= 2):
+    every sampling worker plans h with it on the iteration l-1 internal model."""
+    if config.iteration >= 2 and command_planner is None:
+        raise ConfigError(f"imitate --iter {config.iteration}: the commands h come from the planner of iteration "
+                          f"{config.iteration - 1}'s internal model, and none was given (command_planner)")
+    if config.iteration == 1:
+        command_planner = None  # iteration 1: h = w^T onehot(t)
     torch.set_num_threads(config.ppo.learner_threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,7 +276,8 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     n_workers = sc.resolved_workers() if sc.backend != "inline" else (sc.n_workers or 1)
     sampler = make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
                            config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
-                           max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s)
+                           max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s,
+                           commander=command_planner)
     steps = int(math.ceil(config.ppo.batch_size / sampler.n_envs_total))
 
     def save() -> Path:
@@ -319,7 +321,8 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
                 restarts_now = restarts + sampler.restarts
                 row = {"iteration": iteration, "samples": samples, "wall_s": wall_s,
                        "samples_per_s": batch.n / dt_iter, "iter_s": dt_iter, "sample_s": t1 - t0, "update_s": t2 - t1,
-                       "env_step_s": float(np.mean([s.env_time_s for s in segs])), "restarts": restarts_now,
+                       "env_step_s": float(np.mean([s.env_time_s for s in segs])),
+                       "plan_s": float(np.mean([s.plan_time_s for s in segs])), "restarts": restarts_now,
                        **_episode_stats(segs, n_tasks, facts.dt, batch.task, batch.r),
                        "actor_loss": stats["actor_loss"], "critic_loss": stats["critic_loss"],
                        "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],

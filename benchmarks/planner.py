@@ -16,6 +16,8 @@ file: the rate does not depend on the weights. Both planners get:
       reward), the same temperature 1, noise 1, command bound 1.5, K_plan, N.
 Rows:
     pf_rollout   our planner, inference excluded (particles given)      <- compared with mppi
+                 (it decodes the root motion through planner.folded_root_motion, built once per
+                 plan from the model; mppi can only call the model's root_motion)
     mppi         pytorch_mppi.MPPI.command on the same particles
     *_folded     the same with DishModel.step / root_motion computed the cheap way (FoldedDish),
                  identical values: shows what the model's two methods cost
@@ -57,6 +59,11 @@ class GivenParticles(torch.nn.Module):
         self.m, self.z0 = model, z0
         for k in ("kind", "control", "n_u", "n_state", "n_noise", "n_x", "dt"):
             setattr(self, k, getattr(model, k))
+        # what the planner's folded root-motion decoder reads (planner.folded_root_motion), so the
+        # pf rows plan with the planner's own use of the model, as they do on a DishModel
+        self.gen = model.gen
+        for k in ("rm_index", "rm_sign", "x_mean", "x_std"):
+            self.__dict__[k] = getattr(model, k)
 
     def initial_state(self, x_hist, n, generator=None, h_hist=None):
         return self.z0[:n]

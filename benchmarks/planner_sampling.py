@@ -11,9 +11,10 @@ and iteration 2 (h planned at 1 Hz by the command planner with --particles parti
 samples/s of each, their ratio, the share of the iteration-2 worker's sampling time spent planning,
 and where a plan's time goes (reference path, the model's inference of z_1, the particle filter).
 
-Quality: for each particle count of --quality, an iteration-2 worker with the same seed samples
---quality-steps steps; the plan-ref error is the RMS [m] between every plan's mean path and the
-reference root path it was asked to follow (over all plans, k = 1..K_plan).
+Quality: an iteration-2 worker samples --quality-steps steps per env, recording every replanning's
+inputs; each particle count of --quality replans all of them (seeds 0..2), so the counts are
+compared on the same states. The plan-ref error is the RMS [m] between a plan's mean path and the
+reference root path it was asked to follow (k = 1..K_plan), over all plans.
 
 Defaults use the shipped reference artifacts (read-only): artifacts/reference/iter-1/imitate and
 artifacts/reference/iter-1/fit-latent-dish.
@@ -154,21 +155,51 @@ def main(argv=None):
 
 
 def _quality(args, out, spec, weights, params, planner_spec):
-    """Plan-ref error per particle count, same seed."""
-    out["quality"] = []
-    for n in [int(v) for v in args.quality.split(",") if v.strip()]:
-        w = worker(spec, weights, 7, args.envs, planner_spec(n))
-        segs = [w.sample(params, 500) for _ in range(max(1, args.quality_steps // 500))]
-        eps = [e for s in segs for e in s.episodes]
-        q = {"particles": n, "plan_ref_rms": w.commander.plan_ref_rms(), "plans": int(sum(s.n_plans for s in segs)),
-             "episodes": len(eps), "fall_frac": float(np.mean([e["fell"] for e in eps])) if eps else float("nan"),
-             "reward_per_step": float(np.mean([s.r.mean() for s in segs])),
-             "ms_per_plan": 1e3 * sum(s.plan_time_s for s in segs) / max(1, sum(s.n_plans for s in segs))}
-        w.close()
-        out["quality"].append(q)
-        print(f"quality {n:5d} particles: plan-ref RMS {q['plan_ref_rms']:.4f} m over {q['plans']} plans, "
-              f"reward/step {q['reward_per_step']:.3f}, fell {q['fall_frac']:.2f} of {q['episodes']} episodes, "
-              f"{q['ms_per_plan']:.1f} ms/plan")
+    """Plan-ref error per particle count on the same planning problems.
+
+    One iteration-2 worker samples --quality-steps steps per env and records every replanning's
+    inputs (feature history, commands, pose, reference path, warm start); then each particle count
+    replans all of them from the same seeds, so the counts are compared on identical states (not
+    on the different episodes their own commands would have produced)."""
+    from dishctl.planning.planner import ParticlePlanner
+
+    counts = [int(v) for v in args.quality.split(",") if v.strip()]
+    w = worker(spec, weights, 7, args.envs, planner_spec(max(counts)))
+    problems = []
+    orig = w.commander.planner.plan
+
+    def recording(x_hist, pose, reward, nominal=None, hold_steps=None, h_hist=None):
+        problems.append((np.array(x_hist), np.array(pose), reward, None if nominal is None else np.array(nominal),
+                         hold_steps, None if h_hist is None else np.array(h_hist)))
+        return orig(x_hist, pose, reward, nominal, hold_steps, h_hist)
+
+    w.commander.planner.plan = recording
+    segs = [w.sample(params, 300) for _ in range(max(1, args.quality_steps // 300))]
+    eps = [e for s in segs for e in s.episodes]
+    model, base = w.commander.model, w.commander.cfg.planner
+    w.close()
+    out["quality"] = {"problems": len(problems), "episodes": len(eps),
+                      "fall_frac": float(np.mean([e["fell"] for e in eps])) if eps else float("nan"), "rows": []}
+    print(f"quality: {len(problems)} planning problems from {len(eps)} episodes "
+          f"({out['quality']['fall_frac']:.2f} fell), each replanned with every particle count, seeds 0..2")
+    for n in counts:
+        sq, cnt, c0 = [], 0, time.process_time()
+        for seed in range(3):
+            pl = ParticlePlanner(model, base.model_copy(update={"n_particles": n}), torch.Generator().manual_seed(seed))
+            for x_hist, pose, reward, nominal, hold, h_hist in problems:
+                plan = pl.plan(x_hist, pose, reward, nominal, hold, h_hist)
+                K = plan.path.shape[0] - 1
+                ref = reward.points(np.arange(1, K + 1) * reward.model_dt)
+                d = plan.path[1:, :2] - ref
+                sq.append(float(np.mean(np.sum(d * d, axis=1))))
+                cnt += 1
+        per = np.sqrt(np.asarray(sq))
+        q = {"particles": n, "plan_ref_rms": float(np.sqrt(np.mean(sq))), "plan_ref_median": float(np.median(per)),
+             "plan_ref_sem": float(np.std(per) / np.sqrt(len(per))), "plans": cnt,
+             "cpu_ms_per_plan": 1e3 * (time.process_time() - c0) / max(cnt, 1)}
+        out["quality"]["rows"].append(q)
+        print(f"  {n:5d} particles: plan-ref RMS {q['plan_ref_rms']:.4f} m (median per plan {q['plan_ref_median']:.4f}, "
+              f"s.e. {q['plan_ref_sem']:.4f}) over {cnt} plans, {q['cpu_ms_per_plan']:.1f} CPU-ms/plan")
     out["load_after"] = os.getloadavg()
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))

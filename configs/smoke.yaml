@@ -20,6 +20,10 @@ imitate:
   sampler:
     n_workers: 2
 
+# iteration >= 2 (pipeline -L 2): the iteration-1 planner commands h inside imitate's workers
+command_planner:
+  planner: {n_particles: 32, n_infer: 8, horizon: 20, u_bound: 1.5, n_paths_kept: 0}
+
 collect:
   episodes: 4
   episode_seconds: 4

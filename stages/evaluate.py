@@ -81,7 +81,7 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
     t1 = Table(title="Table Comp1: trajectory following, RMS in metres (mean ± std over episodes; F = fell), "
                      "each row above the paper's value")
     t1.add_column("model", no_wrap=True)
-    t1.add_column("L", justify="right")
+    t1.add_column("L", justify="right", no_wrap=True, min_width=1)
     for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
         t1.add_column(m, justify="right", no_wrap=True)
     for r in comp1:
@@ -91,7 +91,7 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
             t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "")
     t2 = Table(title="Table Comp2: per task (paper's value below each row)")
     for c in ("model", "L", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
-        t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True)
+        t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True, min_width=1)
     for r in comp2:
         t2.add_row(r["model"], str(r.get("iteration", 1)), r["task"], *[fmt_cell(r, m) for m in METRICS[1:]],
                    f"{r['falls']}/{r['episodes']}")

@@ -29,3 +29,17 @@ def test_imitate_stage_writes_resumable_artifact_and_extends(tmp_path):
     cfg3 = SimpleNamespace(**{**vars(cfg), "run": "u"})
     res3 = imitate.run(cfg3, store, init="t/iter-1/imitate")
     assert res3.artifact.manifest["inputs"][0]["id"] == "t/iter-1/imitate"
+
+
+def test_imitate_iteration_2_names_the_missing_iteration_1_inputs(tmp_path):
+    import pytest
+
+    from dishctl.errors import ArtifactError
+
+    store = ArtifactStore(tmp_path / "artifacts")
+    cfg = SimpleNamespace(run="t", seed=3, device=None, env=None, imitate=toy_config(total_samples=1024))
+    with pytest.raises(ArtifactError, match="t/iter-1/imitate"):  # the warm start of iteration 2
+        imitate.run(cfg, store, iteration=2)
+    imitate.run(cfg, store)
+    with pytest.raises(ArtifactError, match="t/iter-1/fit-latent-dish"):  # the planner's model
+        imitate.run(cfg, store, iteration=2)

@@ -82,8 +82,8 @@ class TaskPathCommander:
     """Receding-horizon planning of h for each of a worker's `n_envs` environments (see module)."""
 
     def __init__(self, spec: CommandPlannerSpec, n_envs: int, control_dt: float, seed: int = 0):
+        # torch threads are the worker's (one: the sampler pins OMP/MKL threads of its workers)
         self.cfg = CommandPlannerConfig.model_validate(spec.config)
-        torch.set_num_threads(self.cfg.num_threads)
         self.model = spec.load_model()
         if self.model.control != "h":
             raise ValueError(f"command planner: a {self.model.kind!r} model searches actions, not the command h")

@@ -117,4 +117,3 @@ class CommandPlannerConfig(StrictModel):
     )
     replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
     history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")
-    num_threads: int = Field(1, ge=1, description="torch threads of the planner inside each sampling worker (the worker is one core).")

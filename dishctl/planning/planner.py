@@ -12,6 +12,11 @@ For every particle i = 1..N (all at once, batched):
         normalise; resample the whole histories when ESS < threshold N       (lines 9-10)
     u*_k = sum_i W^(i) u_k^(i)                               (line 12: h_1* = h_nom + E_W[w_1])
 
+Resampling a history is done by keeping each step's values in that step's particle order and the
+resampling ancestors, and gathering every final particle's lineage once at the end (what copying
+the histories at each resampling would give, bit for bit, at O(K N) instead of O(K^2 N) memory
+traffic; tests/test_planning_planner_identity.py keeps the copying filter as the reference).
+
 Iterating the pass around the previous u* is adaptive path-integral control; `resample=False`
 keeps the weights only (the cross-entropy flavour). Everything is (N, ...) tensors: there is no
 Python loop over particles, only over the K_plan steps.

@@ -23,7 +23,13 @@ imitate:
   # DeepMimic's PPO defaults otherwise; these follow what was seen warm-starting the walk policy
   # (issue 4): DeepMimic's 0.05 exploration noise and SGD step make the gait collapse, so a small
   # noise, a small Adam step (10x for the new h weights) and 8 critic-only warm-up iterations.
-  # This is exactly what made artifacts/reference/iter-1/imitate.
+  # Walker (issue 9): the env re-places the reference on the character every cycle (env
+  # sync_root_pos, DeepMimic's default) and training counts a root rotation more than 90 deg off
+  # the reference's as a fall (DeepMimic --enable_root_rot_fail); the ablation in
+  # artifacts/reference/iter-1/imitate/MODEL_CARD.md kept both and rejected noise 0.05 + a
+  # KL-adaptive step and command switching in training (the policy survives switching without it).
+  root_rot_fail_deg: 90
+  eval_every: 10
   ppo:
     exploration: {noise_beg: 0.02, noise_end: 0.02, rate_beg: 1.0, rate_end: 0.2}
     actor_opt: {kind: adam, lr: 5.0e-6, momentum: 0.9, weight_decay: 5.0e-4}
@@ -35,6 +41,14 @@ fit_latent:
   apiae: {n_z: 3, n_h: 1, dt: 0.1, n_linear: 16, gen_hidden: 128, rnn_hidden: 8}
   epochs: 3000
   lr: 0.001
+  # fitted to convergence: evaluate every 2 epochs (a DISH epoch of the reference rollouts is
+  # ~30 s), stop after 8 evaluations without a 1e-3 relative gain, halve the lr after 3;
+  # max_seconds only guards the 60-minute budget of a reference refit.
+  eval_every: 2
+  early_stop_patience: 8
+  lr_schedule: plateau
+  lr_patience: 3
+  max_seconds: 3500
 
 # u_bound: the planner never commands h outside the range the rollouts covered (collect.commands
 # .h_max = 1.5): without it, it drove the reference policy to |h| >> 1 and the humanoid fell.

@@ -9,10 +9,20 @@ gathered at every resampling), with torch's intra-op threads. Ratios are against
 
     .venv/bin/python benchmarks/latent_throughput.py                 # table + breakdown
     .venv/bin/python benchmarks/latent_throughput.py --rounds 5 --batch 128 --threads 2
+    .venv/bin/python benchmarks/latent_throughput.py --inprocess --reps 4   # one process: robust under heavy load
+    .venv/bin/python benchmarks/latent_throughput.py --model .../fit-latent-dish/model.pt \
+        --rollouts .../collect-rollouts/rollouts.h5      # a fitted model on real windows
 
-Rows: `dish` is what `fit` runs (fused kernels, full gradient through the adaptations, the batch
-split into one shard per thread, one intra-op thread each); `dish-envelope` runs the adaptations
-without a graph; `-bf16` lets oneDNN compute the fp32 matmuls in bf16 (fit-latent's
+How many rows the row-sparse backward drops depends on how peaked the particle weights are: few on
+standard-normal windows with a fresh model (~30%), most on real windows with a fitted model (~86%
+on the reference rollouts), so both settings are worth timing. `x best naive` divides by the
+fastest naive row of the run (1 or t threads), the fairer baseline when load makes intra-op threads
+stall.
+
+Rows: `dish` is what `fit` runs (fused kernels, full gradient through the adaptations, the
+row-sparse backward of the generative net, the batch split into one shard per thread, one intra-op
+thread each); `dish-dense` the same with the dense backward (`grad_row_tol = 0`, the previous code
+path); `dish-envelope` runs the adaptations without a graph; `-bf16` lets oneDNN compute the fp32 matmuls in bf16 (fit-latent's
 `matmul_precision: bf16`); `intraop` rows use torch's OpenMP threads instead of shards, with libgomp's
 default (`passive`) or spinning (`active`, OMP_WAIT_POLICY=ACTIVE) wait policy. The breakdown splits
 one single-thread step into its parts (CPU time of the thread, so other load barely shifts it).
@@ -29,12 +39,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
 # ----------------------------------------------------------------------------- the baseline
-def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int):
-    """The authors' APIAE graph ('af' mode) written straightforwardly in torch."""
+def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, x=None):
+    """The authors' APIAE graph ('af' mode) written straightforwardly in torch (on windows `x`
+    (B, K, n_x), normalised, or standard-normal ones)."""
     import torch
     from torch import nn
 
@@ -108,7 +121,7 @@ def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int):
 
     model = Naive()
     opt = torch.optim.Adam(model.parameters(), 1e-3)
-    x = torch.randn(B, K, n_x)
+    x = torch.randn(B, K, n_x) if x is None else x
 
     def step():
         loss = -model(x)
@@ -119,8 +132,11 @@ def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int):
     return step
 
 
-def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt_grad: str, shards: int = 1):
-    """One optimiser step as `dishctl.latent.train.fit` takes it (ShardedStep over `shards` threads)."""
+def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt_grad: str, shards: int = 1,
+                      row_tol: float | None = None, data=None):
+    """One optimiser step as `dishctl.latent.train.fit` takes it (ShardedStep over `shards` threads).
+    `data` = (model, xn, h): a fitted model and real normalised windows instead of a fresh model
+    on standard-normal windows; `row_tol` overrides the row-sparse backward's tolerance."""
     import torch
 
     from dishctl.latent.apiae import DishModel
@@ -128,10 +144,16 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
     from dishctl.latent.io import ModelMeta
     from dishctl.latent.train import Batch, ShardedStep
 
-    model = DishModel(APIAEConfig(K=K, L=L, R=R, adapt_grad=adapt_grad), ModelMeta("bench", n_x), seed=seed)
-    opt = torch.optim.Adam(model.parameters(), 1e-3)
     g = torch.Generator().manual_seed(seed)
-    xn, h = torch.randn(B, K, n_x, generator=g), torch.randn(B, K - 1, 1, generator=g)
+    if data is None:
+        model = DishModel(APIAEConfig(K=K, L=L, R=R, adapt_grad=adapt_grad), ModelMeta("bench", n_x), seed=seed)
+        xn, h = torch.randn(B, K, n_x, generator=g), torch.randn(B, K - 1, 1, generator=g)
+    else:
+        model, xn, h = data
+        model.cfg.adapt_grad = adapt_grad
+    if row_tol is not None:
+        model.cfg.grad_row_tol = row_tol
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
     batch = Batch(xn, h, torch.zeros(B, K - 1, 1))
     sharded = ShardedStep(shards)
 
@@ -143,6 +165,21 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
     return step, model, xn, h, g, opt
 
 
+def real_data(args: argparse.Namespace):
+    """(model, xn (B, K, n_x), h (B, K-1, 1)) from --model / --rollouts, or None."""
+    if not args.model:
+        return None
+    from dishctl.latent.io import load_model
+    from dishctl.latent.rollouts import read_windows
+    from dishctl.latent.train import WindowTensors
+
+    model = load_model(args.model, expect_kind="dish")
+    ws = read_windows(args.rollouts, K=model.cfg.K)
+    idx = np.random.default_rng(0).permutation(len(ws))[: args.batch]
+    b = WindowTensors(ws.subset(np.sort(idx)), model).batch(slice(None))
+    return model, b.xn, b.h
+
+
 def worker(args: argparse.Namespace) -> None:
     import torch
 
@@ -151,11 +188,15 @@ def worker(args: argparse.Namespace) -> None:
     shards = args.threads if args.par == "shards" else 1
     torch.set_num_threads(1 if args.par == "shards" else args.threads)
     B, K, n_x, L, R = args.batch, 10, 90, 32, 4
+    data = real_data(args)
+    if data is not None:
+        B = data[1].shape[0]
+        n_x = data[1].shape[2]
     if args.impl == "naive":
-        step = naive_step_factory(B, K, n_x, L, R, 0)
+        step = naive_step_factory(B, K, n_x, L, R, 0, x=None if data is None else data[1])
     else:
         step = dish_step_factory(B, K, n_x, L, R, 0, "envelope" if args.impl == "dish-envelope" else "full",
-                                 shards)[0]
+                                 shards, row_tol=0.0 if args.impl == "dish-dense" else None, data=data)[0]
     step()
     step()  # warm-up
     best = math.inf
@@ -172,7 +213,10 @@ def breakdown(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(1)
     B, K, n_x, L, R = args.batch, 10, 90, 32, 4
-    step, model, xn, h, g, opt = dish_step_factory(B, K, n_x, L, R, 0, "full")
+    data = real_data(args)
+    if data is not None:
+        B, n_x = data[1].shape[0], data[1].shape[2]
+    step, model, xn, h, g, opt = dish_step_factory(B, K, n_x, L, R, 0, "full", data=data)
 
     def tmin(f, n=5):
         f()
@@ -237,7 +281,48 @@ def breakdown(args: argparse.Namespace) -> None:
     print(json.dumps({"rows": rows, "gen_gflop": flops_gen / 1e9, "batch": B}))
 
 
-def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int) -> dict:
+def inprocess(args: argparse.Namespace) -> None:
+    """Naive, dish, dish-dense and dish-envelope steps built in ONE process on one thread and timed
+    interleaved, step by step: under heavy load (when a subprocess per row takes minutes and
+    intra-op threads stall) this is the robust comparison. Reports the best thread CPU time and the
+    best wall time of each."""
+    import torch
+
+    torch.set_num_threads(1)
+    B, K, n_x, L, R = args.batch, 10, 90, 32, 4
+    steps = {}
+    for impl in ("naive", "dish", "dish-dense", "dish-envelope"):
+        data = real_data(args)  # a fresh copy of the fitted model per row
+        if data is not None:
+            B, n_x = data[1].shape[0], data[1].shape[2]
+        if impl == "naive":
+            steps[impl] = naive_step_factory(B, K, n_x, L, R, 0, x=None if data is None else data[1])
+        else:
+            steps[impl] = dish_step_factory(B, K, n_x, L, R, 0, "envelope" if impl == "dish-envelope" else "full", 1,
+                                            row_tol=0.0 if impl == "dish-dense" else None, data=data)[0]
+    for f in steps.values():
+        f()
+        f()
+    cpu = {k: math.inf for k in steps}
+    wall = {k: math.inf for k in steps}
+    load0 = os.getloadavg()[0]
+    for _ in range(args.reps):
+        for k, f in steps.items():
+            t0, c0 = time.perf_counter(), time.thread_time()
+            f()
+            cpu[k] = min(cpu[k], time.thread_time() - c0)
+            wall[k] = min(wall[k], time.perf_counter() - t0)
+    what = f"real windows of {args.rollouts}, weights of {args.model}" if args.model else \
+        "standard-normal windows, freshly initialised dish model"
+    print(f"in-process, 1 thread, interleaved, best of {args.reps} steps, batch {B}, on {what}; load average "
+          f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end")
+    print(f"{'impl':15s} {'CPU ms':>8s} {'wall ms':>8s} {'windows/s':>10s} {'x naive (CPU)':>14s} {'x naive (wall)':>15s}")
+    for k in steps:
+        print(f"{k:15s} {cpu[k] * 1e3:8.1f} {wall[k] * 1e3:8.1f} {B / wall[k]:10.1f} {cpu['naive'] / cpu[k]:14.2f} "
+              f"{wall['naive'] / wall[k]:15.2f}")
+
+
+def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int, data_args: list[str]) -> dict:
     bf16 = impl.endswith("-bf16")
     impl = impl.removesuffix("-bf16")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -245,7 +330,7 @@ def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int) 
     if omp == "active":
         env["OMP_WAIT_POLICY"] = "ACTIVE"
     cmd = [sys.executable, __file__, "--worker", "--impl", impl, "--threads", str(threads), "--par", par,
-           "--batch", str(batch), "--reps", str(reps)] + (["--bf16"] if bf16 else [])
+           "--batch", str(batch), "--reps", str(reps)] + (["--bf16"] if bf16 else []) + data_args
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -255,6 +340,7 @@ def main() -> None:
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--breakdown-worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--breakdown-only", action="store_true", help="only the per-component breakdown")
+    ap.add_argument("--no-breakdown", action="store_true", help="only the table")
     ap.add_argument("--impl", default="dish")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--par", default="shards", help=argparse.SUPPRESS)
@@ -262,40 +348,69 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=128, help="windows per optimiser step")
     ap.add_argument("--reps", type=int, default=4, help="timed steps per round (best counts)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per configuration")
+    ap.add_argument("--inprocess", action="store_true", help="naive / dish / dish-dense / dish-envelope interleaved "
+                    "in one process on one thread (robust under heavy load)")
+    ap.add_argument("--rows", default=None, help="only these impls, e.g. naive,dish,dish-dense (keeps a run short)")
+    ap.add_argument("--full", action="store_true", help="also the intra-op rows and the OMP wait policies")
+    ap.add_argument("--model", default=None, help="a fitted dish model.pt: time it on real windows (with --rollouts)")
+    ap.add_argument("--rollouts", default=None, help="rollouts.h5 whose windows the step runs on (with --model)")
     args = ap.parse_args()
+    if bool(args.model) != bool(args.rollouts):
+        ap.error("--model and --rollouts go together")
     if args.worker:
         worker(args)
         return
     if args.breakdown_worker:
         breakdown(args)
         return
+    if args.inprocess:
+        inprocess(args)
+        return
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    data_args = ["--model", args.model, "--rollouts", args.rollouts] if args.model else []
     if not args.breakdown_only:
         t = args.threads
         # (impl, threads, parallelism, OMP wait policy); the first row is the named baseline.
-        configs = [("naive", t, "intraop", "passive"), ("naive", t, "intraop", "active"), ("naive", 1, "intraop", "passive"),
-                   ("dish", t, "shards", "passive"), ("dish-bf16", t, "shards", "passive"),
-                   ("dish-envelope", t, "shards", "passive"),
-                   ("dish", t, "intraop", "passive"), ("dish", t, "intraop", "active"), ("dish", 1, "intraop", "passive")]
+        configs = [("naive", t, "intraop", "passive"), ("naive", 1, "intraop", "passive"),
+                   ("dish", t, "shards", "passive"), ("dish", 1, "intraop", "passive"),
+                   ("dish-dense", 1, "intraop", "passive"), ("dish-envelope", t, "shards", "passive"),
+                   ("dish-bf16", t, "shards", "passive")]
+        if args.full:
+            configs += [("naive", t, "intraop", "active"), ("dish", t, "intraop", "passive"),
+                        ("dish", t, "intraop", "active")]
+        configs = list(dict.fromkeys(configs))  # --threads 1 makes some rows the same
+        if args.rows:
+            keep = set(args.rows.split(","))
+            configs = [c for c in configs if c[0] in keep]
+            if not configs or configs[0][0] != "naive":
+                ap.error("--rows must include naive (the baseline)")
         best: dict[tuple, dict] = {}
+        load0 = os.getloadavg()[0]
         for _ in range(args.rounds):
             for c in configs:
-                r = run_sub(c[0], c[1], c[2], c[3], args.batch, args.reps)
+                r = run_sub(c[0], c[1], c[2], c[3], args.batch, args.reps, data_args)
                 if c not in best or r["windows_per_s"] > best[c]["windows_per_s"]:
                     best[c] = r
         base = best[configs[0]]
+        naive_best = max(r["windows_per_s"] for c, r in best.items() if c[0] == "naive")
+        what = f"real windows of {args.rollouts}, weights of {args.model}" if args.model else \
+            "standard-normal windows, freshly initialised dish model"
         print(f"APIAE training step, K=10 n_x=90 L=32 R=4, batch {args.batch} windows, Adam step included "
-              f"(best of {args.rounds} rounds x {args.reps} steps); load average now {os.getloadavg()[0]:.1f}")
-        print(f"{'impl':15s} {'threads':>7s} {'parallel':>9s} {'omp':>8s} {'step ms':>9s} {'windows/s':>10s} {'x naive':>8s}")
+              f"(best of {args.rounds} rounds x {args.reps} steps) on {what}; load average "
+              f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end")
+        print(f"{'impl':15s} {'threads':>7s} {'parallel':>9s} {'omp':>8s} {'step ms':>9s} {'windows/s':>10s} "
+              f"{'x naive':>8s} {'x best naive':>13s}")
         for c in configs:
             r = best[c]
             print(f"{c[0]:15s} {c[1]:7d} {c[2]:>9s} {c[3]:>8s} {r['step_ms']:9.1f} {r['windows_per_s']:10.1f} "
-                  f"{r['windows_per_s'] / base['windows_per_s']:8.2f}")
-    out = subprocess.run([sys.executable, __file__, "--breakdown-worker", "--batch", str(args.batch)],
+                  f"{r['windows_per_s'] / base['windows_per_s']:8.2f} {r['windows_per_s'] / naive_best:13.2f}")
+    if args.no_breakdown:
+        return
+    out = subprocess.run([sys.executable, __file__, "--breakdown-worker", "--batch", str(args.batch)] + data_args,
                          env=env, capture_output=True, text=True, check=True)
     bd = json.loads(out.stdout.strip().splitlines()[-1])
     print(f"\nbreakdown of one dish step (1 thread, CPU ms of the thread, batch {bd['batch']}; "
-          f"generative-net matmuls = {bd['gen_gflop']:.1f} GFLOP per step):")
+          f"generative-net matmuls = {bd['gen_gflop']:.1f} GFLOP per step, dense):")
     for k, v in bd["rows"].items():
         print(f"  {k:62s} {v:8.1f} ms")
 

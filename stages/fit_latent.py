@@ -1,11 +1,19 @@
 """`dishctl fit-latent`: fit the internal model (APIAE latent SDE, or a baseline sas/shs/zaz) on the
 rollouts of an iteration (paper Sec. 3.2, App. "Training internal models").
 
-Reads: <run>/iter-<l>/collect-rollouts (or the artifact given by --rollouts).
+Reads: <run>/iter-<l>/collect-rollouts (or the artifact given by --rollouts) and, at l >= 2 with
+`fit_latent.warm_start` (the default), <run>/iter-<l-1>/fit-latent-<model> to start from.
 Writes: <run>/iter-<l>/fit-latent-<model>/ with model.pt (tensor-only, `dishctl.latent.io`),
-train_state.pt (resumable optimiser state), curve.csv / curve.png, latent.png, rollouts.png and
-MODEL_CARD.md (what the model is, what it was fitted on, how well it does).
-The manifest's inputs link the rollouts; `extra` names the policy the rollouts came from.
+train_state.pt (resumable optimiser state), curve.csv / curve.png, latent.png (held-out latent
+trajectories coloured by h, two views), rollouts.png and MODEL_CARD.md (what the model is, what it
+was fitted on, how well it predicts the root path the way the planner uses it).
+The manifest's inputs link the rollouts (and the warm-start model); `extra` names the policy the
+rollouts came from.
+
+Warm start is the default because iteration l's rollouts come from a policy fine-tuned from
+iteration l-1's with that model's planner in the loop: the motion changes little, so starting from
+the previous model converges in a fraction of the epochs and keeps the latent coordinates (and the
+feature normalisation the model works in) continuous across iterations.
 """
 
 from __future__ import annotations
@@ -14,8 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from dishctl.latent.rollouts import read_windows
-from dishctl.latent.train import fit, plot_curve, plot_latent, plot_rollouts, write_curve_csv
+from dishctl.errors import ArtifactError
+from dishctl.latent.io import load_model
+from dishctl.latent.quality import quality_report
+from dishctl.latent.rollouts import read_episodes, read_windows
+from dishctl.latent.train import fit, plot_curve, plot_rollouts, write_curve_csv
 from dishctl.store import ArtifactKey, ArtifactStore
 from stages._common import StageResult, no_progress, reuse_or_none
 
@@ -31,40 +42,65 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
                                            "device": device})
     fc = type(fc).model_validate(fc.model_dump())  # re-validate the overridden fields
     roll = store.get(rollouts or ArtifactKey(cfg.run, iteration, "collect-rollouts"), stage="collect-rollouts")
+    inputs = [roll]
+    prev = None
+    if fc.warm_start and iteration >= 2:
+        prev_key = ArtifactKey(cfg.run, iteration - 1, "fit-latent", model)
+        try:
+            prev = store.get(prev_key, stage="fit-latent")
+        except ArtifactError as exc:
+            raise ArtifactError(f"{exc}; the warm start of iteration {iteration} needs it (fit it first, or "
+                                f"--set fit_latent.warm_start=false)") from None
+        inputs.append(prev)
     key = ArtifactKey(run=cfg.run, iteration=iteration, stage="fit-latent", variant=model)
     stage_cfg = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"})}
     stage_cfg["fit_latent"]["epochs"] = fc.epochs
-    done = reuse_or_none(store, key, stage_cfg, [roll], force)
+    done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:
         return done
-    with store.writer(key, stage_cfg, [roll], seed=fc.seed, force=force) as w:
+    with store.writer(key, stage_cfg, inputs, seed=fc.seed, force=force) as w:
         ws = read_windows(roll.file(ROLLOUTS_FILE), K=fc.apiae.K)
         train, held = ws.split_by_episode(fc.holdout_fraction, np.random.default_rng(fc.seed))
         if len(held) == 0:
             held = train
-        res = fit(train, held, fc, progress=progress, checkpoint=w.dir / "train_state.pt")
+        init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
+        res = fit(train, held, fc, progress=progress, checkpoint=w.dir / "train_state.pt", model=init)
         res.model.save(w.dir / MODEL_FILE)
         write_curve_csv(res.curve, w.dir / "curve.csv")
         plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")
-        plot_latent(res.model, held, w.dir / "latent.png", seed=fc.seed)
+        held_eps = sorted(set(held.episode.tolist()))
+        episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
+        h_max = float(roll.manifest.get("config", {}).get("collect", {}).get("commands", {}).get("h_max", 1.5))
+        quality = quality_report(res.model, episodes, fc.apiae.K, fc.gait_hz, seed=fc.seed,
+                                 figure=w.dir / "latent.png", h_range=h_max, n_particles=fc.quality_particles,
+                                 title=f"{model}: held-out latent trajectories ({len(episodes)} episodes)")
         yaw = plot_rollouts(res.model, held, w.dir / "rollouts.png", fc.plot_h, seconds=fc.plot_seconds,
                             n_starts=fc.plot_rollouts, seed=fc.seed)
         w.metrics.update(res.metrics)
+        w.metrics.update(quality)
         w.metrics.update(yaw)
-        (w.dir / "MODEL_CARD.md").write_text(_model_card(key.id, roll, ws, fc, res))
+        if prev is not None:
+            w.metrics["warm_start"] = prev.id
+        (w.dir / "MODEL_CARD.md").write_text(_model_card(key.id, roll, ws, fc, res, w.metrics, prev))
         w.extra.update({"rollouts": roll.id, "policy": roll.manifest.get("extra", {}).get("policy"),
-                        "feature_set": ws.meta.feature_set, "held_out_episodes": sorted(set(held.episode.tolist()))})
-    m = res.metrics
+                        "feature_set": ws.meta.feature_set, "held_out_episodes": held_eps,
+                        "warm_start": prev.id if prev is not None else None})
+    m = w.metrics
     lines = [f"model: {w.artifact.path / MODEL_FILE}",
-             f"held-out recon RMS {m['held_recon_rms']:.3f} (fraction of feature std), "
-             f"{m['held_recon_rms_raw']:.4f} raw; median {m['windows_per_s_median']:.0f} windows/s"]
+             f"{m['epochs']} epochs (stopped by {m['stopped']}, best at {m['best_epoch']}); held-out recon RMS "
+             f"{m['held_recon_rms']:.3f} (fraction of feature std), {m['held_recon_rms_raw']:.4f} raw; "
+             f"median {m['windows_per_s_median']:.0f} windows/s"]
     if "held_elbo" in m:
-        lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window (first pass {m['held_elbo_first_pass']:.2f})")
+        lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1)")
+    errs = [f"{h}: {m[f'root_err_{h}']:.3f} m (floor {m[f'floor_root_err_{h}']:.3f})" for h in ("1s", "5s")
+            if f"root_err_{h}" in m]
+    if errs:
+        lines.append("open-loop root error on held-out episodes, " + "; ".join(errs))
     return StageResult(w.artifact, summary={"lines": lines})
 
 
-def _model_card(aid: str, roll: Any, ws: Any, fc: Any, res: Any) -> str:
-    m = res.metrics
+def _model_card(aid: str, roll: Any, ws: Any, fc: Any, res: Any, m: dict[str, Any], prev: Any) -> str:
     lines = [
         f"# internal model: {aid}",
         "",
@@ -74,16 +110,32 @@ def _model_card(aid: str, roll: Any, ws: Any, fc: Any, res: Any) -> str:
         "",
         f"- data: feature set `{ws.meta.feature_set}` (n_x = {ws.meta.n_x}), {m['train_windows']} training / "
         f"{m['held_windows']} held-out windows of K = {ws.K} steps at dt = {ws.dt} s (held-out = whole episodes)",
-        f"- training: {m['epochs']} epochs (stopped by {m['stopped']}), batch {fc.batch_size}, Adam lr {fc.lr}, "
-        f"median {m['windows_per_s_median']:.0f} windows/s",
+        f"- training: {m['epochs']} epochs (stopped by {m['stopped']}; best held-out objective at epoch "
+        f"{m['best_epoch']}, whose weights these are), batch {fc.batch_size}, Adam lr {fc.lr} "
+        f"({fc.lr_schedule} schedule, final {m['lr_final']:.2g}), early stopping after {fc.early_stop_patience} "
+        f"evaluations without a {fc.early_stop_min_delta:g} relative improvement, median "
+        f"{m['windows_per_s_median']:.0f} windows/s"
+        + (f"; warm start from `{prev.id}`" if prev is not None else "; fresh initialisation"),
         f"- held-out reconstruction RMS: {m['held_recon_rms']:.4f} of the feature std ({m['held_recon_rms_raw']:.4f} raw)",
     ]
     if "held_elbo" in m:
-        lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window after R = {fc.apiae.R} passes "
-                     f"({m['held_elbo_first_pass']:.2f} after the first)")
+        lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass)")
+    for h in ("1s", "5s"):
+        if f"root_err_{h}" in m:
+            lines.append(f"- open-loop root-position error after {h[:-1]} s on held-out episodes: {m[f'root_err_{h}']:.3f} m "
+                         f"over {m[f'root_err_{h}_n']} starts (integrating the recorded root-motion features: "
+                         f"{m[f'floor_root_err_{h}']:.3f} m); inferred from K frames, rolled out under the recorded "
+                         f"{'commands' if res.model.control == 'h' else 'actions'}")
+    shares = [(k[len("gait_share@"):], v, m.get(f"peak_hz@{k[len('gait_share@'):]}")) for k, v in m.items()
+              if k.startswith("gait_share@")]
+    if shares:
+        lines.append(f"- latent structure (share of the held-out latent trajectory's variance within 0.2 Hz of the "
+                     f"gait frequency {fc.gait_hz:.3f} Hz or its harmonic; spectral peak): "
+                     + ", ".join(f"{b}: {v:.2f} (peak {p:.2f} Hz)" for b, v, p in shares))
     lines += [
         "- files: model.pt (tensor-only; `dishctl.latent.io.load_model`), curve.csv/.png (training curve), "
-        "latent.png (held-out latent states coloured by measured yaw rate), rollouts.png (open-loop root paths "
+        "latent.png (held-out latent trajectories coloured by h, two views), rollouts.png (open-loop root paths "
         "coloured by h), train_state.pt (resume state)",
         "",
     ]

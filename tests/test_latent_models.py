@@ -32,7 +32,7 @@ def test_fused_likelihood_matches_autograd_and_passes_gradcheck():
     z = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True, generator=_gen(1))
     x = torch.randn(2, 5, dtype=torch.float64, generator=_gen(2))
     torch.testing.assert_close(dec.nll(z, x), dec.nll_reference(z, x))
-    f = lambda z, W1, b1, W2, b2: _GaussianNLL.apply(z, x, W1, b1, W2, b2, -1.0)  # noqa: E731
+    f = lambda z, W1, b1, W2, b2: _GaussianNLL.apply(z, x, W1, b1, W2, b2, -1.0, 0.0)  # noqa: E731
     assert torch.autograd.gradcheck(f, (z, dec.l1.weight, dec.l1.bias, dec.l2.weight, dec.l2.bias))
 
 

@@ -44,6 +44,11 @@ def test_collect_then_fit_writes_linked_artifacts(run_cfg):
     for name in ("model.pt", "curve.csv", "curve.png", "latent.png", "rollouts.png", "train_state.pt", "MODEL_CARD.md"):
         assert name in fa.manifest["files"], name
     assert "held_elbo" in fa.metrics and "held_recon_rms" in fa.metrics and fa.metrics["epochs"] == 2
+    # the planner-style quality numbers: 3 s episodes reach the 1 s horizon, not the 5 s one
+    assert fa.metrics["root_err_1s"] > 0 and fa.metrics["root_err_1s_n"] >= 1 and "root_err_5s" not in fa.metrics
+    assert fa.metrics["floor_root_err_1s"] >= 0 and "held_elbo_first_pass" in fa.metrics
+    card = (fa.path / "MODEL_CARD.md").read_text()
+    assert "open-loop root-position error after 1 s" in card and "at R = 1" in card
     model = load_model(fa.file("model.pt"), expect_kind="dish")
     assert model.n_x == 90 and model.meta.root_motion_index == [0, 2, 4]
     assert fit_stage.run(cfg, store, iteration=1, model="dish").up_to_date
@@ -60,3 +65,20 @@ def test_fit_latent_needs_the_iterations_rollouts(run_cfg):
     cfg, store = run_cfg
     with pytest.raises(ArtifactError, match="iter-2/collect-rollouts"):
         fit_stage.run(cfg, store, iteration=2, model="dish")
+
+
+def test_fit_latent_warm_starts_from_the_previous_iteration(run_cfg):
+    import stages.fit_latent as fit_stage
+
+    cfg, store = run_cfg
+    prev = store.get("t/iter-1/fit-latent-dish")
+    res = fit_stage.run(cfg, store, iteration=2, model="dish", rollouts="t/iter-1/collect-rollouts").artifact
+    assert [i["id"] for i in res.manifest["inputs"]] == ["t/iter-1/collect-rollouts", prev.id]
+    assert res.metrics["warm_start"] == prev.id and res.manifest["extra"]["warm_start"] == prev.id
+    assert "warm start from `t/iter-1/fit-latent-dish`" in (res.path / "MODEL_CARD.md").read_text()
+    # no iteration-1 sas' model to start from: a clear error, and the way out
+    with pytest.raises(ArtifactError, match="warm_start=false"):
+        fit_stage.run(cfg, store, iteration=2, model="sas", rollouts="t/iter-1/collect-rollouts")
+    cold = cfg.model_copy(update={"fit_latent": cfg.fit_latent.model_copy(update={"warm_start": False})})
+    sas = fit_stage.run(cold, store, iteration=2, model="sas", rollouts="t/iter-1/collect-rollouts").artifact
+    assert "warm_start" not in sas.metrics and len(sas.manifest["inputs"]) == 1

@@ -121,3 +121,23 @@ def test_longer_fits_tighter_bounds_and_R4_vs_R1_training(data):
     assert res4.metrics["held_recon_rms"] < 0.3
     assert (e4["model"] < 0.7 * e4["mean"]).all() and e4["model"].mean() < 0.45 * e4["mean"].mean()
     assert table[("trained R=4", 4)] > table[("trained R=1", 1)]
+
+
+def test_planner_style_root_path_predictions_and_latent_structure(dish, tmp_path):
+    """On whole held-out episodes: the open-loop root path 1 s ahead is far better than 'standing
+    still' (the character walks ~1 m/s), and the latent trajectory is a gait limit cycle: most of
+    its variance sits at the system's 1 Hz gait frequency, in every command bin."""
+    from dishctl.latent.quality import quality_report
+    from dishctl.latent.synthetic import episode_sequences
+
+    eps = episode_sequences(SYSTEM, n=4, T=80)
+    q = quality_report(dish.model, eps, K=10, gait_hz=SYSTEM.f0, figure=tmp_path / "latent.png", n_particles=16)
+    moved_1s = np.mean([np.linalg.norm(e.pose[t + 10, :2] - e.pose[t, :2]) for e in eps for t in range(9, 69, 10)])
+    print("\nquality:", {k: round(v, 3) for k, v in q.items()}, "distance walked in 1 s:", round(moved_1s, 2))
+    assert q["root_err_1s"] < 0.3 * moved_1s
+    assert q["floor_root_err_1s"] < q["root_err_1s"]  # integrating the true features is the floor
+    assert q["root_err_5s_n"] > 0 and q["root_err_5s"] > q["root_err_1s"]
+    shares = [v for k, v in q.items() if k.startswith("gait_share@")]
+    assert len(shares) >= 2 and min(shares) > 0.5
+    assert all(abs(v - SYSTEM.f0) < 0.25 for k, v in q.items() if k.startswith("peak_hz@"))
+    assert (tmp_path / "latent.png").stat().st_size > 10_000

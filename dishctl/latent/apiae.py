@@ -128,7 +128,7 @@ class DishModel(InternalModel):
         # log q0(z) - log p0(z); the 2 pi terms cancel.
         log_q0 = -0.5 * (eps0 * eps0).sum(-1) - 0.5 * torch.log(var0).sum(-1, keepdim=True)
         log_p0 = -0.5 * (z * z).sum(-1) / cfg.p0_var - 0.5 * n_z * math.log(cfg.p0_var)
-        logw = log_p0 - log_q0 - self.gen.nll(z, xn[:, 0])  # (B, L)
+        logw = log_p0 - log_q0 - self.gen.nll(z, xn[:, 0], cfg.grad_row_tol)  # (B, L)
         lse = torch.logsumexp(logw, dim=1)
         bound = lse - log_L
         logw = logw - lse.unsqueeze(1)
@@ -143,7 +143,7 @@ class DishModel(InternalModel):
         arange_L = torch.arange(L, device=xn.device).expand(B, L)
         for k in range(K - 1):
             z = self.dyn.euler(z, v[:, :, k], dt)
-            logw = logw - self.gen.nll(z, xn[:, k + 1]) - u_dw[:, :, k]
+            logw = logw - self.gen.nll(z, xn[:, k + 1], cfg.grad_row_tol) - u_dw[:, :, k]
             lse = torch.logsumexp(logw, dim=1)
             bound = bound + lse - u_sq[:, k]
             logw = logw - lse.unsqueeze(1)

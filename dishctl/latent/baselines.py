@@ -212,10 +212,16 @@ class ZAZModel(_NormalisedModel):
     @torch.no_grad()
     def evaluate(self, batch: Any, generator: torch.Generator | None = None) -> dict[str, float]:
         xn = batch.xn
-        mu, _ = self.encode(xn)
+        B, K, _ = xn.shape
+        mu, logvar = self.encode(xn)
         x_vae = self.gen.mean(mu)
         x_roll = self.gen.mean(self._latent_rollout(mu[:, 0], batch.a_n))
+        # the training loss at the posterior mean (no sampling), for early stopping
+        nll = self.gen.nll(mu.reshape(B * K, 1, self.n_z), xn.reshape(B * K, -1)).view(B, K)
+        kl = 0.5 * (mu * mu + logvar.exp() - 1.0 - logvar).sum(-1)
+        loss = (nll + self.cfg.vae_beta * kl).sum(1).mean() + ((x_roll - xn) ** 2).sum(-1).sum(1).mean()
         return {
+            "loss": float(loss),
             "recon_rms": float((x_roll - xn).pow(2).mean().sqrt()),  # K-step rollout via the latent
             "recon_rms_raw": float(((x_roll - xn) * self.x_std).pow(2).mean().sqrt()),
             "vae_recon_rms": float((x_vae - xn).pow(2).mean().sqrt()),

@@ -32,6 +32,10 @@ class APIAEConfig(StrictModel):
     init_A: float = Field(-1.0, description="Initial A = init_A * I of every linear model.")
     init_sigma: float = Field(0.01, description="Initial entries of sigma (n_z x n_h) of every linear model.")
     log_std_min: float = Field(-5.0, description="Floor of the generative log-std (normalised units).")
+    grad_row_tol: float = Field(
+        1e-12, ge=0, lt=1e-6, description="Particles whose upstream gradient is at most this fraction of the "
+        "largest are left out of the generative net's backward (row-sparse; the gradient is unchanged to "
+        "fp32 round-off); 0 = dense backward.")
     adapt_grad: Literal["full", "envelope"] = Field(
         "full",
         description="'full': backpropagate through the R-1 adaptations (authors); 'envelope': treat the "
@@ -57,7 +61,8 @@ class FitLatentConfig(StrictModel):
     apiae: APIAEConfig = Field(default_factory=APIAEConfig, description="DISH model settings.")
     baseline: BaselineConfig = Field(default_factory=BaselineConfig, description="Baseline settings.")
     epochs: int = Field(3000, ge=1, description="Passes over the training windows (authors: 3000).")
-    max_seconds: Optional[float] = Field(None, gt=0, description="Stop after this wall time (None: no limit).")
+    max_seconds: Optional[float] = Field(None, gt=0, description="Guard only: stop after this wall time "
+                                         "(None: no limit); convergence is judged by early stopping.")
     batch_size: int = Field(128, ge=1, description="Windows per optimiser step.")
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (authors: 1e-3).")
     grad_clip: Optional[float] = Field(100.0, gt=0, description="Clip the global gradient norm (None: off).")
@@ -66,6 +71,22 @@ class FitLatentConfig(StrictModel):
     eval_every: int = Field(10, ge=1, description="Evaluate held-out ELBO / reconstruction every N epochs.")
     eval_windows: int = Field(512, ge=1, description="Held-out windows used per evaluation.")
     checkpoint_every: int = Field(50, ge=1, description="Write a resumable checkpoint every N epochs.")
+    early_stop_patience: Optional[int] = Field(
+        10, ge=1, description="Stop when the held-out objective (DISH: ELBO; baselines: their held-out loss) "
+        "has not improved by early_stop_min_delta for this many evaluations; the best evaluated weights are "
+        "kept (None: run all epochs).")
+    early_stop_min_delta: float = Field(
+        1e-3, ge=0, description="Improvement that counts, relative to |best held-out objective| (1e-3 of a "
+        "-1000 nats/window ELBO is 1 nat).")
+    lr_schedule: Literal["plateau", "cosine", "constant"] = Field(
+        "plateau", description="'plateau': multiply the lr by lr_factor after lr_patience evaluations without "
+        "improvement (same test as early stopping); 'cosine': cosine decay from lr to lr_min over `epochs`.")
+    lr_factor: float = Field(0.5, gt=0, lt=1, description="Factor of a plateau lr reduction.")
+    lr_patience: int = Field(3, ge=0, description="Evaluations without improvement before a plateau lr reduction.")
+    lr_min: float = Field(1e-5, ge=0, description="Floor of the learning rate.")
+    warm_start: bool = Field(
+        True, description="At iteration l >= 2, start from the iteration l-1 model of the same kind (its weights "
+        "and feature normalisation) instead of a fresh initialisation; no effect at l = 1.")
     num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
                              "shards computed in parallel, one torch intra-op thread each.")
     device: str = Field("cpu", description="Torch device (cpu, cuda).")
@@ -73,6 +94,9 @@ class FitLatentConfig(StrictModel):
         "fp32", description="CPU fp32 matmuls computed in bf16 by oneDNN (fp32 in/out; ~2x faster matmuls on "
         "CPUs with AMX/AVX512-BF16, ~0.3% relative error); fp32 = exact.")
     seed: int = Field(0, description="Seed of initialisation, shuffling and sampling.")
+    gait_hz: float = Field(1.0 / 1.2333, gt=0, description="Gait frequency [Hz] of the latent-structure number "
+                           "(walker clips: one 38-frame cycle at 30 fps = 1.233 s).")
+    quality_particles: int = Field(32, ge=1, description="Particles of the open-loop root-path predictions.")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
     plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],

@@ -371,3 +371,51 @@ def read_windows(path: str | Path, expect_feature_set: str | None = None, K: int
                      root_motion_sign=attrs["root_motion_sign"], n_a=int(attrs["n_a"]), n_h=int(attrs["n_h"]))
     return WindowSet(x=x.astype(np.float32), h=interval_mean(h_all), a=interval_mean(a_all), episode=w_ep.astype(np.int64),
                      meta=meta, dt=float(attrs["model_dt"]), attrs=attrs, **norm)
+
+
+@dataclass
+class EpisodeSequence:
+    """One whole episode at the model rate (every `stride`-th control step), for open-loop checks.
+
+    x (T, n_x) features at the frames, pose (T, 3) planar root pose (X, Y, yaw) at the frames,
+    h (T-1, n_h) / a (T-1, n_a) mean command / action over each transition (as in the windows)."""
+
+    x: np.ndarray
+    h: np.ndarray
+    a: np.ndarray
+    pose: np.ndarray
+    episode: int = 0
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+def read_episodes(path: str | Path, episodes: list[int] | np.ndarray | None = None) -> list[EpisodeSequence]:
+    """Episodes of a rollout file at the model rate (all, or those listed), without the fall row
+    (nor the `fall_margin_steps` rows before it) of an episode that fell."""
+    path = Path(path)
+    out: list[EpisodeSequence] = []
+    with open_rollouts(path) as f:
+        stride, margin = int(f.attrs["stride"]), int(f.attrs["fall_margin_steps"])
+        st, ln, fl = f["episodes/start"][:], f["episodes/length"][:], f["episodes/fell"][:]
+        want = range(len(st)) if episodes is None else [int(e) for e in episodes]
+        for e in want:
+            if not 0 <= e < len(st):
+                raise DataError(f"{path}: no episode {e} (the file holds {len(st)})")
+            s0, n = int(st[e]), int(ln[e]) - ((1 + margin) if fl[e] else 0)
+            if n < 1:
+                continue
+            rows = slice(s0, s0 + n)
+            x, pose = f["steps/x"][rows], f["steps/pose"][rows].astype(np.float64)
+            a, h = f["steps/a"][rows].astype(np.float64), f["steps/h"][rows].astype(np.float64)
+            T = (n - 1) // stride + 1
+            frames = stride * np.arange(T)
+
+            def interval_mean(v: np.ndarray) -> np.ndarray:
+                c = np.concatenate([np.zeros((1, v.shape[1])), np.cumsum(v, axis=0)])
+                t0 = frames[:-1]
+                return ((c[t0 + stride] - c[t0]) / stride).astype(np.float32)
+
+            out.append(EpisodeSequence(x=x[frames].astype(np.float32), h=interval_mean(h), a=interval_mean(a),
+                                       pose=pose[frames], episode=e))
+    return out

@@ -196,3 +196,20 @@ def open_loop_errors(model, system: SyntheticSystem, x_mean: np.ndarray, x_std: 
         "mean": np.sqrt((mean_err ** 2).mean(axis=(0, 2))),
         "noise": np.full(K, np.sqrt(np.mean((system.s_x / x_std) ** 2))),
     }
+
+
+def episode_sequences(system: SyntheticSystem, n: int = 6, T: int = 100, seed: int = 11,
+                      hold: tuple[int, int] = (30, 60)):
+    """Whole held-out episodes (`EpisodeSequence`, model rate) of `system` under piecewise-constant
+    commands held 3-6 s, with the planar root pose integrated (Euler, as `root_path`) from the
+    noiseless root motion x[0:3] of the true state; for the planner-style open-loop checks."""
+    from dishctl.latent.rollouts import EpisodeSequence
+    from dishctl.latent.train import root_path
+
+    rng = np.random.default_rng(seed)
+    h = piecewise_commands(n, T, rng, hold=hold)
+    seq = system.simulate(h, rng)
+    rm = system.observe(seq["y"].astype(np.float64))[..., :3]  # (n, T, 3) true root motion
+    pose = root_path(np.transpose(rm, (1, 0, 2))[:-1], system.dt)  # (T, n, 3)
+    return [EpisodeSequence(x=seq["x"][i], h=seq["h"][i, :-1, None], a=seq["a"][i, :-1],
+                            pose=pose[:, i], episode=i) for i in range(n)]

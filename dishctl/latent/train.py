@@ -3,10 +3,12 @@
 The loop (`fit`) reads top to bottom: normalise the windows once, then per epoch shuffle, take
 optimiser steps on batches of windows (each model supplies `loss(batch)`), measure windows/s, and
 every `eval_every` epochs evaluate the held-out windows (ELBO for DISH, reconstruction RMS for all)
-with a fixed-seed generator, so curve points are comparable. A resumable checkpoint is written
-every `checkpoint_every` epochs. Plots (`plot_*`) draw the training curve, the latent states of
-held-out windows coloured by the measured yaw rate, and open-loop model rollouts of the root path
-coloured by the command (the paper's Fig. latent).
+with a fixed-seed generator, so curve points are comparable. The held-out objective (minus the ELBO
+for DISH, the held-out loss for the baselines) drives a reduce-on-plateau (or cosine) learning-rate
+schedule and early stopping, and the best evaluated weights are the result; `max_seconds` is only a
+guard. A resumable checkpoint is written every `checkpoint_every` epochs. Plots (`plot_*`) draw the
+training curve and open-loop model rollouts of the root path coloured by the command (the paper's
+Fig. latent c/d); the latent-space figure and the planner-style metrics are in `quality`.
 """
 
 from __future__ import annotations
@@ -44,8 +46,9 @@ class ShardedStep:
     autograd accumulates the shards' gradients into .grad thread-safely. Each shard gets its own
     generator seeded from the caller's, so results do not depend on thread timing."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, flush_denormal: bool = False):
         self.n = max(1, int(n))
+        self.flush_denormal = bool(flush_denormal)
         self.pool = None
         if self.n > 1:
             from concurrent.futures import ThreadPoolExecutor
@@ -65,6 +68,7 @@ class ShardedStep:
         bounds = np.linspace(0, B, n + 1).astype(int)
 
         def work(i: int) -> tuple[float, dict[str, float], float]:
+            torch.set_flush_denormal(self.flush_denormal)  # per thread (MXCSR); see `fit`
             sl = slice(int(bounds[i]), int(bounds[i + 1]))
             shard = Batch(batch.xn[sl], batch.h[sl], batch.a_n[sl])
             w = (sl.stop - sl.start) / B
@@ -158,11 +162,31 @@ def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: i
     return {k: (math.sqrt(v) if "rms" in k else v) for k, v in acc.items()}
 
 
-def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, epoch: int,
-                curve: list[dict[str, float]], gen: torch.Generator, elapsed: float) -> None:
+def held_objective(model_kind: str, row: dict[str, float]) -> float:
+    """The held-out quantity early stopping and the lr schedule minimise: minus the ELBO for DISH
+    (nats/window), the held-out training loss for the baselines (their appendix losses)."""
+    return -row["held_elbo"] if model_kind == "dish" else row["held_loss"]
+
+
+@dataclass
+class _Progress:
+    """What the fit loop must remember across a resume besides model, optimiser and generator."""
+
+    epoch: int = 0
+    elapsed: float = 0.0
+    lr: float = 0.0
+    best: float = math.inf  # best held-out objective so far
+    best_epoch: int = 0
+    bad_evals: int = 0  # evaluations since the last improvement (early stopping)
+    bad_lr: int = 0  # evaluations since the last improvement or lr reduction (plateau schedule)
+
+
+def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, prog: _Progress,
+                curve: list[dict[str, float]], gen: torch.Generator, best_state: dict[str, Tensor] | None) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "elapsed": elapsed,
-                "curve": json.dumps(curve), "gen": gen.get_state()}, tmp)
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": prog.epoch, "elapsed": prog.elapsed,
+                "progress": json.dumps(prog.__dict__), "curve": json.dumps(curve), "gen": gen.get_state(),
+                "best_state": best_state or {}}, tmp)
     tmp.replace(path)
 
 
@@ -183,9 +207,25 @@ def matmul_precision(mode: str):
 
 def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
         checkpoint: str | Path | None = None, model: InternalModel | None = None) -> FitResult:
-    """Fit cfg.model on `train`, evaluating on `held`. Resumes from `checkpoint` if it exists."""
-    with matmul_precision(cfg.matmul_precision):
-        return _fit(train, held, cfg, progress, checkpoint, model)
+    """Fit cfg.model on `train` until the held-out objective stops improving, evaluating on `held`.
+
+    `model`: start from these weights and this normalisation (a warm start) instead of a fresh
+    model. Resumes from `checkpoint` if it exists (the resumed run continues the same schedule).
+
+    Subnormal floats are flushed to zero while fitting: the particle weights put gradients of
+    1e-38 and below on most particles, x86 CPUs compute on subnormals many times slower, and
+    values 1e-30 below the largest gradient change nothing (measured: -7% step time)."""
+    torch.set_flush_denormal(True)
+    try:
+        with matmul_precision(cfg.matmul_precision):
+            return _fit(train, held, cfg, progress, checkpoint, model)
+    finally:
+        torch.set_flush_denormal(False)  # torch's (and the CPU's) default
+
+
+def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    for group in opt.param_groups:
+        group["lr"] = lr
 
 
 def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None,
@@ -200,6 +240,8 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     if model is not None and (model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x):
         raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
                         f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
+    if model is not None and model.kind != cfg.model:
+        raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
     if model is None:
         model = make_model(cfg, train.meta)
         model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
@@ -211,21 +253,28 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     ho = WindowTensors(held.subset(np.sort(ho_idx)), model, device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     curve: list[dict[str, float]] = []
-    start_epoch, elapsed = 0, 0.0
+    prog = _Progress(lr=cfg.lr)
+    best_state: dict[str, Tensor] | None = None
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.is_file():
         st = torch.load(ckpt, map_location="cpu", weights_only=True)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
-        start_epoch, elapsed = int(st["epoch"]), float(st["elapsed"])
         curve = json.loads(st["curve"])
         gen.set_state(st["gen"])
+        prog = _Progress(**json.loads(st["progress"])) if "progress" in st else \
+            _Progress(epoch=int(st["epoch"]), elapsed=float(st["elapsed"]), lr=cfg.lr)
+        best_state = st.get("best_state") or None
 
     n, B = len(tr), min(cfg.batch_size, len(tr))
     stopped = "epochs"
-    t_start = time.perf_counter() - elapsed
-    sharded = ShardedStep(n_shards)
+    t_start = time.perf_counter() - prog.elapsed
+    sharded = ShardedStep(n_shards, flush_denormal=True)
+    start_epoch = prog.epoch
     for epoch in range(start_epoch, cfg.epochs):
+        if cfg.lr_schedule == "cosine":
+            prog.lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
+        _set_lr(opt, prog.lr)
         t0 = time.perf_counter()
         perm = torch.randperm(n, generator=gen)
         sums: dict[str, float] = {}
@@ -248,25 +297,41 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
         dt_epoch = time.perf_counter() - t0
         row: dict[str, float] = {"epoch": epoch + 1, **{f"train_{k}": v / steps for k, v in sums.items()},
                                  "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch,
-                                 "skipped_batches": skipped}
+                                 "skipped_batches": skipped, "lr": prog.lr}
         last = epoch + 1 == cfg.epochs
         over_time = cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds
+        converged = False
         if (epoch + 1) % cfg.eval_every == 0 or last or over_time or epoch == start_epoch:
             row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
+            obj = held_objective(cfg.model, row)
+            if math.isfinite(obj) and obj < prog.best - cfg.early_stop_min_delta * abs(prog.best if math.isfinite(prog.best) else obj):
+                prog.best, prog.best_epoch, prog.bad_evals, prog.bad_lr = obj, epoch + 1, 0, 0
+                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            else:
+                prog.bad_evals += 1
+                prog.bad_lr += 1
+                if cfg.lr_schedule == "plateau" and prog.bad_lr > cfg.lr_patience and prog.lr > cfg.lr_min:
+                    prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
+            converged = cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
         curve.append(row)
+        prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
         if progress is not None:
-            info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s") if k in row}
+            info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s", "lr") if k in row}
             progress(epoch + 1, cfg.epochs, "fit-latent", **info)
-        if ckpt is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or last or over_time):
-            _save_state(ckpt, model, opt, epoch + 1, curve, gen, time.perf_counter() - t_start)
-        if over_time:
-            stopped = "max_seconds"
+        stop = "early_stop" if converged else "max_seconds" if over_time else None
+        if ckpt is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or last or stop):
+            _save_state(ckpt, model, opt, prog, curve, gen, best_state)
+        if stop:
+            stopped = stop
             break
     sharded.close()
+    if best_state is not None and cfg.early_stop_patience is not None:
+        model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
     wps = [r["windows_per_s"] for r in curve]
     metrics = {
         "model": cfg.model, "epochs": int(curve[-1]["epoch"]) if curve else 0, "stopped": stopped,
+        "best_epoch": prog.best_epoch, "lr_final": prog.lr,
         "train_windows": len(train), "held_windows": len(ho), **{f"held_{k}": v for k, v in final.items()},
         "windows_per_s_median": float(np.median(wps)) if wps else 0.0,
     }
@@ -306,13 +371,6 @@ def open_loop(model: InternalModel, x_hist: np.ndarray | Tensor, u_seq: np.ndarr
     return torch.stack(out)
 
 
-def _yaw_rate_of_windows(ws: WindowSet) -> np.ndarray:
-    """Measured yaw rate (W, K), averaged over each window (a 1 s moving average at K=10, dt=0.1)."""
-    idx, sign = np.asarray(ws.meta.root_motion_index), np.asarray(ws.meta.root_motion_sign)
-    w = ws.x[..., idx[2]] * sign[2]
-    return np.repeat(w.mean(1, keepdims=True), ws.K, axis=1)
-
-
 def plot_curve(curve: list[dict[str, float]], path: str | Path, title: str = "") -> None:
     import matplotlib
 
@@ -334,38 +392,6 @@ def plot_curve(curve: list[dict[str, float]], path: str | Path, title: str = "")
     axes[1].set_xlabel("epoch")
     axes[1].set_ylabel("held-out recon RMS (fraction of std)")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_latent(model: InternalModel, held: WindowSet, path: str | Path, seed: int = 0, max_windows: int = 400,
-                title: str = "") -> None:
-    """Latent states of held-out windows in 3-D, coloured by the measured yaw rate (paper Fig. latent a/b).
-    Models without a latent (sas', shs') show the first 3 principal components of their state."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    sub = held.subset(np.arange(min(len(held), max_windows)))
-    data = WindowTensors(sub, model)
-    gen = torch.Generator().manual_seed(seed)
-    zs = []
-    for i in range(0, len(data), 128):
-        zs.append(model.latent(data.batch(slice(i, i + 128)), gen))
-    z = torch.cat(zs).reshape(-1, zs[0].shape[-1]).numpy()
-    label = "latent z"
-    if z.shape[1] > 3:
-        zc = z - z.mean(0)
-        _, _, vt = np.linalg.svd(zc, full_matrices=False)
-        z, label = zc @ vt[:3].T, "state PCA"
-    c = _yaw_rate_of_windows(sub).reshape(-1)
-    fig = plt.figure(figsize=(6, 5))
-    ax = fig.add_subplot(projection="3d")
-    sc = ax.scatter(z[:, 0], z[:, 1], z[:, 2] if z.shape[1] > 2 else np.zeros(len(z)), c=c, cmap="coolwarm", s=3)
-    fig.colorbar(sc, ax=ax, shrink=0.7, label="measured yaw rate [rad/s] (1 s mean)")
-    ax.set_title(title or f"{model.kind}: {label} of held-out windows")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -432,4 +458,4 @@ def write_curve_csv(curve: list[dict[str, float]], path: str | Path) -> None:
 
 
 __all__ = ["Batch", "WindowTensors", "make_model", "fit", "FitResult", "evaluate", "root_path", "open_loop",
-           "plot_curve", "plot_latent", "plot_rollouts", "write_curve_csv"]
+           "plot_curve", "plot_rollouts", "write_curve_csv"]

@@ -1,0 +1,76 @@
+"""The fit loop runs to convergence: early stopping on the held-out objective keeps the best
+evaluated weights, the plateau schedule lowers the learning rate, an interrupted fit resumes
+where it stopped (same curve as an uninterrupted one), and a warm start begins from the given
+model (on the synthetic system of `dishctl.latent.synthetic`)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dishctl.errors import DataError
+from dishctl.latent.config import APIAEConfig, FitLatentConfig
+from dishctl.latent.synthetic import SyntheticSystem, make_windowsets
+from dishctl.latent.train import fit, held_objective
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_windowsets(SyntheticSystem(n_x=8, seed=1), n_seq=24, T=30, K=6, hop=3, seed=1)
+
+
+def _cfg(model="dish", **kw):
+    base = dict(model=model, apiae=APIAEConfig(K=6, L=8, R=2), epochs=6, batch_size=16, eval_every=1,
+                eval_windows=64, lr=1e-2, num_threads=1, seed=0)
+    base.update(kw)
+    return FitLatentConfig(**base)
+
+
+def test_early_stopping_keeps_the_best_evaluated_weights_and_lowers_the_lr(data):
+    train, held = data
+    # lr far too high: the held-out objective soon stops improving
+    res = fit(train, held, _cfg("shs", epochs=200, lr=0.3, early_stop_patience=4, lr_patience=1, lr_factor=0.5))
+    assert res.stopped == "early_stop" and res.metrics["epochs"] < 200
+    evals = [r for r in res.curve if "held_loss" in r]
+    best = min(evals, key=lambda r: r["held_loss"])
+    assert res.metrics["best_epoch"] == best["epoch"]
+    assert res.metrics["epochs"] - res.metrics["best_epoch"] >= 4  # patience counted in evaluations
+    # the returned model is the best one, not the last
+    assert res.metrics["held_loss"] == pytest.approx(best["held_loss"], rel=1e-6)
+    lrs = [r["lr"] for r in res.curve]
+    assert lrs[0] == 0.3 and min(lrs) < 0.3 and all(b <= a for a, b in zip(lrs, lrs[1:]))
+
+
+def test_cosine_schedule_decays_to_the_floor(data):
+    train, held = data
+    res = fit(train, held, _cfg("shs", epochs=5, lr_schedule="cosine", lr_min=1e-4, early_stop_patience=None))
+    lrs = [r["lr"] for r in res.curve]
+    assert lrs[0] == pytest.approx(1e-2) and all(b < a for a, b in zip(lrs, lrs[1:]))
+    assert lrs[-1] == pytest.approx(1e-4 + 0.5 * (1e-2 - 1e-4) * (1 + math.cos(math.pi * 4 / 5)))
+
+
+def test_an_interrupted_fit_resumes_to_the_same_curve(data, tmp_path):
+    train, held = data
+    full = fit(train, held, _cfg(epochs=4), checkpoint=tmp_path / "a.pt")
+    fit(train, held, _cfg(epochs=2, checkpoint_every=1), checkpoint=tmp_path / "b.pt")  # "interrupted" after 2
+    resumed = fit(train, held, _cfg(epochs=4), checkpoint=tmp_path / "b.pt")
+    assert [r["epoch"] for r in resumed.curve] == [1, 2, 3, 4]
+    for a, b in zip(full.curve, resumed.curve):
+        for k in ("train_elbo", "held_elbo", "lr"):
+            if k in a:
+                assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-4), (a["epoch"], k)
+    assert resumed.metrics["held_elbo"] == pytest.approx(full.metrics["held_elbo"], rel=1e-5)
+
+
+def test_warm_start_begins_from_the_given_model(data):
+    train, held = data
+    first = fit(train, held, _cfg(epochs=6))
+    warm = fit(train, held, _cfg(epochs=1, seed=5), model=first.model)
+    cold = fit(train, held, _cfg(epochs=1, seed=5))
+    assert held_objective("dish", warm.curve[0]) < held_objective("dish", cold.curve[0]) - 10.0
+    with pytest.raises(DataError, match="warm start from a 'dish' model"):
+        fit(train, held, _cfg("shs", epochs=1), model=first.model)

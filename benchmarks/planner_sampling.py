@@ -164,6 +164,10 @@ def _quality(args, out, spec, weights, params, planner_spec):
     from dishctl.planning.planner import ParticlePlanner
 
     counts = [int(v) for v in args.quality.split(",") if v.strip()]
+    if not counts:
+        if args.out:
+            args.out.write_text(json.dumps(out, indent=2))
+        return out
     w = worker(spec, weights, 7, args.envs, planner_spec(max(counts)))
     problems = []
     orig = w.commander.planner.plan

@@ -111,9 +111,11 @@ class CommandPlannerConfig(StrictModel):
     model: Literal["dish", "shs"] = Field("dish", description="Which iteration-(l-1) internal model plans h (a command-searching one).")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(n_particles=128, n_infer=32, u_bound=1.5, n_paths_kept=0),
-        description="Planner settings inside sampling. 128 particles (not the paper's 1024): the plan-ref error on the reference paths "
-        "was measured at 1024 / 256 / 128 and 128 keeps it (benchmarks/planner_tasks.py --sampling-particles); n_infer 32 (the "
-        "training L) resampled to n_particles; h bounded to the +-1.5 the rollouts were collected with.",
+        description="Planner settings inside sampling. 128 particles (not the paper's 1024): on the same 41 planning problems from "
+        "iteration-2 sampling (reference policy and DISH model of artifacts/reference/iter-1, 3 seeds each) the plan-ref RMS was "
+        "3.508 / 3.513 / 3.524 m at 1024 / 256 / 128 particles (s.e. 0.09 m) for 36 / 23 / 21 CPU-ms a plan "
+        "(benchmarks/planner_sampling.py); n_infer 32 (the training L) resampled to n_particles; h bounded to the +-1.5 the "
+        "rollouts were collected with.",
     )
     replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
     history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")

@@ -53,14 +53,17 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
                                 f"--set fit_latent.warm_start=false)") from None
         inputs.append(prev)
     key = ArtifactKey(run=cfg.run, iteration=iteration, stage="fit-latent", variant=model)
-    stage_cfg = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"})}
+    stage_cfg = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
+                 "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
     stage_cfg["fit_latent"]["epochs"] = fc.epochs
     done = reuse_or_none(store, key, stage_cfg, inputs, force)
     if done is not None:
         return done
     with store.writer(key, stage_cfg, inputs, seed=fc.seed, force=force) as w:
         ws = read_windows(roll.file(ROLLOUTS_FILE), K=fc.apiae.K)
-        train, held = ws.split_by_episode(fc.holdout_fraction, np.random.default_rng(fc.seed))
+        # one held-out split for every model kind, so DISH and the baselines are judged on the same episodes
+        split_seed = _seed(cfg, "fit-latent-split", iteration)
+        train, held = ws.split_by_episode(fc.holdout_fraction, np.random.default_rng(split_seed))
         if len(held) == 0:
             held = train
         init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None

@@ -57,6 +57,8 @@ def test_collect_then_fit_writes_linked_artifacts(run_cfg):
     assert shs.id == "t/iter-1/fit-latent-shs"
     assert load_model(shs.file("model.pt")).kind == "shs"
     json.dumps(shs.metrics)
+    # every model kind is judged on the same held-out episodes
+    assert shs.manifest["extra"]["held_out_episodes"] == fa.manifest["extra"]["held_out_episodes"]
 
 
 def test_fit_latent_needs_the_iterations_rollouts(run_cfg):

@@ -155,12 +155,14 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
         model.cfg.grad_row_tol = row_tol
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     batch = Batch(xn, h, torch.zeros(B, K - 1, 1))
-    sharded = ShardedStep(shards)
+    sharded = ShardedStep(shards, flush_denormal=True)
 
     def step():
+        torch.set_flush_denormal(True)  # as `fit` does (per thread; off again for the naive rows)
         opt.zero_grad()
         sharded(model, batch, g)
         opt.step()
+        torch.set_flush_denormal(False)
 
     return step, model, xn, h, g, opt
 

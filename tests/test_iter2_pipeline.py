@@ -1,0 +1,67 @@
+"""End to end through the CLI: the smoke profile's L = 2 DISH loop (Algorithm 2) on the real
+humanoid, resumed as 'up to date', and an iteration-1 change rerunning exactly what depends on it
+in both iterations."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+STAGES = [(1, "imitate"), (1, "collect-rollouts"), (1, "fit-latent-dish"), (2, "imitate"), (2, "collect-rollouts"),
+          (2, "fit-latent-dish"), (2, "evaluate"), (2, "navigate-bugtrap-particle-dish")]
+
+
+def _dishctl(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dishctl.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=900)
+
+
+def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iteration_1_change(tmp_path):
+    root = tmp_path / "art"
+    base = ["pipeline", "--config", str(REPO / "configs" / "smoke.yaml"), "--run", "e2e", "--artifacts", str(root), "-L", "2"]
+    first = _dishctl(*base)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    for l, stage in STAGES:
+        assert (root / "e2e" / f"iter-{l}" / stage / "manifest.json").is_file(), (l, stage)
+
+    # iteration 2 trained from iteration 1: warm start and the planner's model are its inputs
+    im2 = json.loads((root / "e2e/iter-2/imitate/manifest.json").read_text())
+    assert [i["id"] for i in im2["inputs"]] == ["e2e/iter-1/imitate", "e2e/iter-1/fit-latent-dish"]
+    assert im2["extra"]["commands"]["source"] == "planner" and im2["metrics"]["plan_share_of_sampling"] > 0
+    col2 = json.loads((root / "e2e/iter-2/collect-rollouts/manifest.json").read_text())
+    assert col2["inputs"][0]["id"] == "e2e/iter-2/imitate"
+    # Table Comp1 with DISH (L = 1) and DISH+ (L = 2) side by side, next to the paper's values
+    ev = json.loads((root / "e2e/iter-2/evaluate/manifest.json").read_text())
+    assert set(ev["metrics"]["comp1"]) == {"dish/iter-1", "dish/iter-2"}
+    assert ev["metrics"]["comp1"]["dish/iter-2"]["paper_ref_true"] == 0.1452
+    assert {i["id"] for i in ev["inputs"]} == {"e2e/iter-1/imitate", "e2e/iter-1/fit-latent-dish",
+                                              "e2e/iter-2/imitate", "e2e/iter-2/fit-latent-dish"}
+    rows = list(csv.DictReader(open(root / "e2e/iter-2/evaluate/comp1.csv")))
+    assert [(r["model"], r["iteration"]) for r in rows] == [("dish", "1"), ("dish", "2")]
+    assert rows[0]["paper_plan_ref"] == "0.1576"
+
+    again = _dishctl(*base)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert again.stdout.count("up to date") == len(STAGES), again.stdout[-3000:]
+
+    # an iteration-1 field: collect-rollouts (1) and everything downstream of it in both iterations
+    changed = _dishctl(*base, "--set", "collect.episodes=5")
+    assert changed.returncode == 0, changed.stderr[-2000:]
+    out = changed.stdout
+    assert "up to date: e2e/iter-1/imitate" in out
+    for l, stage in STAGES[1:]:
+        assert f"done: e2e/iter-{l}/{stage}" in out, (l, stage, out[-3000:])
+    assert out.count("up to date") == 1
+
+    # an iteration-2-only field (the planner commanding h inside imitate at l >= 2): iteration 1 untouched
+    planner = _dishctl(*base, "--set", "collect.episodes=5", "--set", "command_planner.replan_hz=2.0")
+    assert planner.returncode == 0, planner.stderr[-2000:]
+    out = planner.stdout
+    for l, stage in STAGES[:3]:
+        assert f"up to date: e2e/iter-{l}/{stage}" in out, (l, stage)
+    for l, stage in STAGES[3:]:
+        assert f"done: e2e/iter-{l}/{stage}" in out, (l, stage)

@@ -187,6 +187,11 @@ def _store(cfg_or_root: Any):
     return ArtifactStore(root, lock_wait_s=float(os.environ.get("DISHCTL_LOCK_WAIT_S", "0") or 0))
 
 
+def _store_at(root: Optional[Path], config: Optional[Path]):
+    """The store at --artifacts, or at the config's artifact_root."""
+    return _store(root if root is not None else _root_from_config(config))
+
+
 class RichProgress:
     """Adapter from the library's `progress(done, total, description, **info)` to a rich bar."""
 
@@ -413,7 +418,7 @@ def artifacts_ls(
     """List artifacts: complete ones with their key metrics, unfinished ones as 'partial'."""
 
     def go():
-        store = _store(root if root is not None else _root_from_config(config))
+        store = _store_at(root, config)
         rows = []
         for e in store.entries():
             if run and not e.id.startswith(run + "/"):
@@ -461,7 +466,7 @@ def artifacts_gc(
     """Delete the replaced artifacts kept under <run>/iter-<l>/.replaced/ (nothing else)."""
 
     def go():
-        store = _store(root if root is not None else _root_from_config(config))
+        store = _store_at(root, config)
         gone = store.gc(dry_run=dry_run)
         for p, n in gone:
             out.print(f"{'would delete' if dry_run else 'deleted'}: {p} ({n / 1e6:.1f} MB)", highlight=False)
@@ -480,7 +485,7 @@ def artifacts_freeze(
     """Mark a run frozen (a FROZEN file in its folder), or unfreeze it with --undo."""
 
     def go():
-        store = _store(root if root is not None else _root_from_config(config))
+        store = _store_at(root, config)
         store.freeze(run_name, not undo)
         out.print(f"run {run_name!r} is {'no longer ' if undo else ''}frozen")
 
@@ -494,7 +499,7 @@ def artifacts_show(
 ) -> None:
     """Show an artifact's manifest (inputs, files, provenance) and metrics as tables."""
     def go():
-        store = _store(root if root is not None else _root_from_config(config))
+        store = _store_at(root, config)
         art = store.get(artifact_id, check=False)  # showing a damaged artifact is how one inspects it
         m = art.manifest
         t = Table(title=f"artifact {art.id}", show_header=False)
@@ -528,7 +533,7 @@ def artifacts_verify(
 ) -> None:
     """Re-hash every payload file and report corruption; exits 1 if anything is wrong."""
     def go():
-        store = _store(root if root is not None else _root_from_config(config))
+        store = _store_at(root, config)
         bad = 0
         results = store.verify(artifact_id)
         for aid, problems in results:

@@ -81,7 +81,3 @@ class RunConfig(StrictModel):
 def load_run_config(path: str | Path | None, overrides: list[str] | None = None) -> RunConfig:
     """Load a `RunConfig` from YAML plus `--set` overrides (`ConfigError` names file and field)."""
     return load_config(RunConfig, path, overrides)
-
-
-def section_dump(model: Any) -> dict[str, Any]:
-    return model.model_dump(mode="json")

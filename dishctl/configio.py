@@ -119,6 +119,23 @@ def load_config(model: type[M], path: str | Path | None, overrides: list[str] | 
     return build_model(model, data, source)
 
 
+def override(model: M, updates: dict[str, Any], source: str = "") -> M:
+    """`model` with `updates` applied and the whole model validated again, as a YAML value would be.
+
+    updates: {dotted.field: value}, e.g. {"seed": 3, "sampler.backend": "ray"}; a value of None
+    leaves that field as it is (an option the user did not give). `ConfigError` names the field."""
+    data = model.model_dump()
+    for dotted, value in updates.items():
+        if value is None:
+            continue
+        *path, last = dotted.split(".")
+        node = data
+        for k in path:
+            node = node[k]
+        node[last] = value.model_dump() if isinstance(value, BaseModel) else value
+    return build_model(type(model), data, source or type(model).__name__)
+
+
 def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 

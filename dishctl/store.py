@@ -396,9 +396,6 @@ class ArtifactStore:
     def path_of(self, key: ArtifactKey) -> Path:
         return self.root / key.run / f"iter-{key.iteration}" / key.name
 
-    def partial_dir(self, key: ArtifactKey) -> Path:
-        return self.root / key.run / f"iter-{key.iteration}" / (_PARTIAL + key.name)
-
     def writer(self, key: ArtifactKey, config: Any, inputs: list[Artifact] | None = None, *,
                seed: int | None = None, force: bool = False,
                validate: Callable[[Path], None] | None = None) -> StageWriter:

@@ -1,53 +1,273 @@
-"""What every stage shares: its result type, the progress callback, and the standard preamble."""
+"""The stage contract: what a stage declares, and the one runner every stage goes through.
+
+A stage module declares one `Stage` (as its module-level `STAGE`) and nothing else is needed for
+it to become a CLI command and a step of `dishctl pipeline` (DVC's `dvc.yaml` stages, in Python):
+
+    STAGE = Stage(
+        name="fit-latent", section="fit_latent", summary="Fit the internal model ...",
+        key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "fit-latent", o["model"]),
+        inputs=_inputs,          # (cfg, l, opts) -> [Need(...)], including iteration l-1's artifacts
+        prepare=_prepare,        # Ctx -> Prepared(identity config, inputs in manifest order)
+        body=_body,              # (Ctx, StageWriter) -> summary lines; writes the payload
+        options=(Option("model", "--model", "dish", help=...),),
+        pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.models],
+    )
+
+`run_stage` does the rest in one order for every stage: resolve the declared inputs (a missing one
+is an `ArtifactError` naming it and how to make it), let the stage build its identity config,
+reuse the artifact when it is up to date, otherwise say why it runs again (which config keys or
+which input changed), open the store's writer and run the body. A stage knows no physics and no
+maths; it calls the library.
+"""
 
 from __future__ import annotations
 
 import importlib
+import pkgutil
 from dataclasses import dataclass, field
-from types import ModuleType
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
-from dishctl.errors import NotBuiltError
+from dishctl.config import RunConfig
+from dishctl.errors import ArtifactError, NotBuiltError
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 
-from dishctl.store import Artifact, ArtifactKey, ArtifactStore
-
-
-class Progress(Protocol):
-    """Progress callback: `progress(done, total, description, **info)`; total may be None."""
-
-    def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None: ...
+ProgressFn = Callable[..., None]
+Opts = dict[str, Any]
 
 
 def no_progress(done: float, total: float | None, description: str = "", **info: Any) -> None:
+    """The progress callback of a caller that shows none: `progress(done, total, description, **info)`."""
     return None
+
+
+@dataclass(frozen=True)
+class Need:
+    """One declared input of a stage: the artifact `ref` (key or id) made by stage `stage`.
+
+    optional: a missing artifact is passed to the stage as None instead of stopping it.
+    remedy: appended to the error when a required artifact is missing (how to do without it).
+    """
+
+    role: str
+    ref: ArtifactKey | str
+    stage: str
+    optional: bool = False
+    remedy: str = ""
+
+    @property
+    def id(self) -> str:
+        return self.ref.id if isinstance(self.ref, ArtifactKey) else str(self.ref).strip("/")
+
+
+@dataclass(frozen=True)
+class Option:
+    """A stage-specific CLI option, passed to the stage as `opts[param]`."""
+
+    param: str
+    flag: str
+    default: Any = None
+    help: str = ""
+    type: Any = str
+    secondary: str | None = None  # '--no-resume' for a boolean '--resume'
+
+
+@dataclass
+class Ctx:
+    """What the runner hands a stage: the typed run config, the store, the iteration, the stage's
+    options, its seed and torch device (`stage_resources`), and its resolved inputs by role."""
+
+    stage: "Stage"
+    cfg: RunConfig
+    store: ArtifactStore
+    iteration: int
+    opts: Opts
+    seed: int
+    device: str
+    force: bool = False
+    progress: ProgressFn = no_progress
+    needs: list[Need] = field(default_factory=list)
+    found: dict[str, Artifact | None] = field(default_factory=dict)
+    state: dict[str, Any] = field(default_factory=dict)  # what prepare hands the body
+    previous: Artifact | None = None  # an up-to-date artifact the body extends (imitate: more samples)
+
+    def input(self, role: str) -> Artifact:
+        art = self.found.get(role)
+        if art is None:
+            raise ArtifactError(f"stage {self.stage.name}: input {role!r} is not resolved")
+        return art
+
+
+@dataclass
+class Prepared:
+    """A stage's identity: the config slice its artifact is made from and its inputs (manifest
+    order). Both decide 'up to date'; everything that can be wrong with them fails before the body."""
+
+    config: dict[str, Any]
+    inputs: list[Artifact]
 
 
 @dataclass
 class StageResult:
-    """What a stage returns: the artifact, and whether it was already up to date."""
+    """What a stage returns: the artifact, whether it was already up to date, why it ran."""
 
     artifact: Artifact
     up_to_date: bool = False
     summary: dict[str, Any] = field(default_factory=dict)
+    why: str | None = None  # why it ran: 'new', or which config keys / inputs changed
 
 
-def reuse_or_none(store: ArtifactStore, key: ArtifactKey, stage_cfg: Any, inputs: list[Artifact],
-                  force: bool) -> StageResult | None:
-    """The 'up to date' short cut: same config and same inputs -> do nothing."""
-    if force:
-        return None
-    done = store.up_to_date(key, stage_cfg, inputs)
-    return StageResult(done, up_to_date=True) if done is not None else None
+def _default_prepare(ctx: Ctx) -> Prepared:
+    section = getattr(ctx.cfg, ctx.stage.section) if ctx.stage.section else None
+    config = {ctx.stage.section: section.model_dump(mode="json")} if section is not None else {}
+    return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 
-ProgressFn = Callable[..., None]
+def every_iteration(cfg: RunConfig, L: int) -> list[tuple[int, Opts]]:
+    """The default pipeline plan of a stage: once per iteration 1..L, no options."""
+    return [(l, {}) for l in range(1, L + 1)]
 
 
-def load_stage(name: str) -> ModuleType:
-    """The module `stages.<name>`; a stage that does not exist yet is a `NotBuiltError`."""
+@dataclass(frozen=True)
+class Stage:
+    """A declared stage (see the module docstring).
+
+    name: the CLI command and the artifact's stage name ('fit-latent').
+    section: the `RunConfig` section it reads ('fit_latent'), or None.
+    key: (cfg, iteration, opts) -> the artifact it writes.
+    inputs: (cfg, iteration, opts) -> the artifacts it reads, iteration l-1's included.
+    prepare: Ctx -> `Prepared`; default: {section: <section dump>} and the found inputs.
+    body: (Ctx, writer) -> summary lines; writes the payload into `writer.dir`.
+    finished: (Ctx, artifact) -> whether an up-to-date artifact is complete (default: yes).
+    reused: (Ctx, artifact) -> summary lines of a reused artifact.
+    seed_name: (opts) -> the name its seed is derived from (`RunConfig.stage_seed`); None: `cfg.seed`.
+    pipeline: (cfg, L) -> [(iteration, opts)] it runs as in `dishctl pipeline`; None: never.
+    label: (opts) -> words after the name in the pipeline's step label ('dish' of 'fit-latent dish').
+    """
+
+    name: str
+    summary: str
+    key: Callable[[RunConfig, int, Opts], ArtifactKey]
+    body: Callable[[Ctx, StageWriter], list[Any]]
+    section: str | None = None
+    inputs: Callable[[RunConfig, int, Opts], list[Need]] = lambda cfg, l, o: []
+    prepare: Callable[[Ctx], Prepared] = _default_prepare
+    finished: Callable[[Ctx, Artifact], bool] = lambda ctx, art: True
+    reused: Callable[[Ctx, Artifact], list[Any]] = lambda ctx, art: []
+    options: tuple[Option, ...] = ()
+    seed_name: Callable[[Opts], str] | None = None
+    pipeline: Callable[[RunConfig, int], list[tuple[int, Opts]]] | None = every_iteration
+    label: Callable[[Opts], str] = lambda opts: " ".join(str(v) for v in opts.values() if v is not None)
+    module: str = ""  # the module that declared it (set by `all_stages`)
+
+    def opts(self, given: Opts) -> Opts:
+        """The stage's options: its declared defaults of None overlaid with what was given."""
+        out: Opts = {o.param: None for o in self.options}
+        unknown = set(given) - set(out)
+        if unknown:
+            raise TypeError(f"stage {self.name}: unknown options {sorted(unknown)}")
+        out.update(given)
+        return out
+
+
+def stage_resources(cfg: RunConfig, seed_name: str | None, iteration: int) -> tuple[int, str]:
+    """(seed, torch device) of a stage: a seed derived from the run's one seed per (stage, iteration)
+    (the run's seed itself when `seed_name` is None), and the run's resolved device."""
+    seed = cfg.seed if seed_name is None else cfg.stage_seed(seed_name, iteration)
+    return seed, cfg.torch_device()
+
+
+def resolve(store: ArtifactStore, need: Need) -> Artifact | None:
+    """The artifact a `Need` names, its files verified; None for a missing optional one."""
+    if need.optional:
+        key = need.ref if isinstance(need.ref, ArtifactKey) else None
+        art = store.find(key) if key is not None else (store.get(need.ref, stage=need.stage)
+                                                       if (store.root / need.id / "manifest.json").is_file() else None)
+        return store.check(art) if art is not None else None
     try:
-        return importlib.import_module(f"stages.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("stages"):
-            raise NotBuiltError(f"stage {name!r} is not built yet") from None
+        return store.get(need.ref, stage=need.stage)
+    except ArtifactError as exc:
+        if need.remedy:
+            raise ArtifactError(f"{exc}; {need.remedy}") from None
         raise
+
+
+def make_ctx(stage: Stage, cfg: RunConfig, store: ArtifactStore, iteration: int, opts: Opts, *,
+             force: bool = False, progress: ProgressFn = no_progress) -> Ctx:
+    opts = stage.opts(opts)
+    seed, device = stage_resources(cfg, stage.seed_name(opts) if stage.seed_name else None, iteration)
+    return Ctx(stage, cfg, store, iteration, opts, seed, device, force=force, progress=progress,
+               needs=stage.inputs(cfg, iteration, opts))
+
+
+def prepare(ctx: Ctx) -> Prepared:
+    """Resolve the declared inputs and let the stage build its identity (nothing is simulated)."""
+    ctx.found = {n.role: resolve(ctx.store, n) for n in ctx.needs}
+    return ctx.stage.prepare(ctx)
+
+
+def status(ctx: Ctx, prep: Prepared) -> tuple[Artifact | None, str | None]:
+    """(the up-to-date artifact or None, why it would run: 'new' or the stale reason)."""
+    key = ctx.stage.key(ctx.cfg, ctx.iteration, ctx.opts)
+    try:
+        old = ctx.store.find(key)
+    except ArtifactError as exc:
+        return None, f"its manifest is unreadable ({exc})"
+    if old is None:
+        return None, "new"
+    why = ctx.store.stale_reason(old, prep.config, prep.inputs)
+    return (old, None) if why is None else (None, why)
+
+
+def run_stage(stage: Stage, cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False,
+              progress: ProgressFn = no_progress, **opts: Any) -> StageResult:
+    """Run one declared stage: inputs -> identity -> reuse check -> writer -> body -> result."""
+    ctx = make_ctx(stage, cfg, store, iteration, opts, force=force, progress=progress)
+    prep = prepare(ctx)
+    done, why = (None, "--force") if force else status(ctx, prep)
+    if done is not None:
+        if stage.finished(ctx, done):
+            return StageResult(done, up_to_date=True, summary={"lines": stage.reused(ctx, done)})
+        ctx.previous, why = done, "extending the finished artifact (its config asks for more)"
+    key = stage.key(cfg, iteration, ctx.opts)
+    with store.writer(key, prep.config, prep.inputs, seed=ctx.seed, force=force or done is not None) as w:
+        lines = stage.body(ctx, w)
+    assert w.artifact is not None
+    return StageResult(w.artifact, summary={"lines": lines}, why=why)
+
+
+# ---------------------------------------------------------------------- the declared stages
+
+_EXTRA: dict[str, Stage] = {}
+
+
+def register(stage: Stage) -> Stage:
+    """Declare a stage from outside the `stages` package (a plug-in, a test)."""
+    _EXTRA[stage.name] = stage
+    return stage
+
+
+def unregister(name: str) -> None:
+    _EXTRA.pop(name, None)
+
+
+def all_stages() -> dict[str, Stage]:
+    """Every declared stage by name: each `stages/<module>.py` with a `STAGE`, then registered ones."""
+    import stages
+
+    out: dict[str, Stage] = {}
+    for info in sorted(pkgutil.iter_modules(stages.__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"stages.{info.name}")
+        st = getattr(mod, "STAGE", None)
+        if isinstance(st, Stage):
+            out[st.name] = st
+    return {**out, **_EXTRA}
+
+
+def get_stage(name: str) -> Stage:
+    """The declared stage `name`; one that does not exist (yet) is a `NotBuiltError`."""
+    stages = all_stages()
+    if name not in stages:
+        raise NotBuiltError(f"stage {name!r} is not built yet (declared: {', '.join(stages)})")
+    return stages[name]

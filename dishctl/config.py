@@ -22,13 +22,14 @@ Override any field from the CLI with `--set imitate.ppo.batch_size=1024`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 
 from dishctl._base import StrictModel
 from dishctl.configio import load_config
 from dishctl.latent.config import CollectConfig, FitLatentConfig
+from dishctl.registry import DISH, MODELS
 from dishctl.planning.config import CommandPlannerConfig, EvaluateConfig, NavigateConfig
 from dishctl.rl.config import ImitateConfig
 from dishctl.sim.config import EnvConfig
@@ -37,8 +38,8 @@ from dishctl.sim.config import EnvConfig
 class PipelineConfig(StrictModel):
     """What `dishctl pipeline` runs after the imitate -> collect -> fit loop."""
 
-    models: list[Literal["dish", "sas", "shs", "zaz"]] = Field(
-        default_factory=lambda: ["dish"], description="Internal models fitted at every iteration."
+    models: list[Annotated[str, MODELS.validator()]] = Field(
+        default_factory=lambda: [DISH], description="Internal models fitted at every iteration."
     )
     evaluate: bool = Field(True, description="Run `evaluate` on the last iteration.")
     maps: list[str] = Field(default_factory=lambda: ["bugtrap", "cluttered"],

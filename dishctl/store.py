@@ -48,6 +48,7 @@ from pydantic import BaseModel
 from dishctl import __version__
 from dishctl.configio import canonical_json, config_hash
 from dishctl.errors import ArtifactError, DataError, DishError, SchemaError
+from dishctl.registry import DISH
 
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1
@@ -521,7 +522,7 @@ class ArtifactStore:
         hints = []
         if stage in _MAKES:
             variant = key.variant if key else name[len(stage) + 1:] or ""
-            cmd = _MAKES[stage].format(run=run, it=it[5:], variant=variant or "dish",
+            cmd = _MAKES[stage].format(run=run, it=it[5:], variant=variant or DISH,
                                        variant0=(variant or "bugtrap").split("-")[0])
             hints.append(f"make it with `{cmd}`")
         if elsewhere:

@@ -40,6 +40,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import APIAEConfig
 from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import BackwardRNN, GaussianDecoder, LocallyLinear
+from dishctl.registry import DISH
 
 
 @dataclass
@@ -79,7 +80,7 @@ def systematic_resample(logw: Tensor, generator: torch.Generator | None) -> Tens
 class DishModel(InternalModel):
     """APIAE latent SDE with the planner interface of `InternalModel` (state = z, control = h)."""
 
-    kind = "dish"
+    kind = DISH
     control = "h"
 
     def __init__(self, cfg: APIAEConfig, meta: ModelMeta, seed: int = 0):

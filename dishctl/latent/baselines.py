@@ -27,6 +27,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import BaselineConfig
 from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import GaussianDecoder, LocallyLinear, init_linear_
+from dishctl.registry import SAS, SHS, ZAZ
 
 
 class _NormalisedModel(InternalModel):
@@ -152,21 +153,21 @@ class _StateSpaceModel(_NormalisedModel):
 class SASModel(_StateSpaceModel):
     """sas': state-action-state transition model (no command, no latent)."""
 
-    kind = "sas"
+    kind = SAS
     control = "a"
 
 
 class SHSModel(_StateSpaceModel):
     """shs': state-command-state transition model (command, no latent)."""
 
-    kind = "shs"
+    kind = SHS
     control = "h"
 
 
 class ZAZModel(_NormalisedModel):
     """zaz': VAE latent (n_z) + latent dynamics driven by actions (no command)."""
 
-    kind = "zaz"
+    kind = ZAZ
     control = "a"
 
     def __init__(self, cfg: BaselineConfig, meta: ModelMeta, dt: float = 0.1, seed: int = 0):

@@ -29,6 +29,7 @@ from dishctl.errors import ConfigError, DataError, DishError
 from dishctl.latent.commands import nearest_task, sample_schedule
 from dishctl.latent.config import CollectConfig
 from dishctl.latent.rollouts import EpisodeData, RolloutWriter
+from dishctl.registry import DEEPMIMIC_PREFIX, POLICY_SOURCES, is_deepmimic
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -48,14 +49,10 @@ class PolicySpec:
 def build_policy(spec: PolicySpec) -> PolicyFn:
     """The callable policy of a spec (called inside each worker)."""
     if spec.kind == "checkpoint":
-        from dishctl.rl.checkpoint import load_policy
-
-        pol = load_policy(spec.ref)
-        return lambda s, h: pol.act(s, h)
+        return POLICY_SOURCES.load("checkpoint")(spec.ref)
     if spec.kind == "deepmimic":
-        from dishctl.rl.playback import load_policy as load_named
-
-        return load_named(spec.ref if spec.ref.startswith("deepmimic:") else f"deepmimic:{spec.ref}")
+        ref = spec.ref if is_deepmimic(spec.ref) else DEEPMIMIC_PREFIX + spec.ref
+        return POLICY_SOURCES.load("deepmimic")(ref)
     if spec.kind == "factory":
         mod, _, fn = spec.ref.partition(":")
         if not mod or not fn:

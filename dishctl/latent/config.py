@@ -6,11 +6,12 @@ authors' public APIAE code (update rate 0.1, Adam 1e-3, resampling below ESS 0.3
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 from pydantic import Field, model_validator
 
 from dishctl._base import StrictModel
+from dishctl.registry import DISH, MODELS
 
 
 class APIAEConfig(StrictModel):
@@ -57,7 +58,7 @@ class BaselineConfig(StrictModel):
 class FitLatentConfig(StrictModel):
     """The `fit-latent` stage: which model, how long, how to evaluate."""
 
-    model: Literal["dish", "sas", "shs", "zaz"] = Field("dish", description="Internal model to fit.")
+    model: Annotated[str, MODELS.validator()] = Field(DISH, description="Internal model to fit.")
     apiae: APIAEConfig = Field(default_factory=APIAEConfig, description="DISH model settings.")
     baseline: BaselineConfig = Field(default_factory=BaselineConfig, description="Baseline settings.")
     epochs: int = Field(3000, ge=1, description="Passes over the training windows (authors: 3000).")

@@ -2,7 +2,7 @@
 
 Layout (loaded with `torch.load(weights_only=True)`, so loading never runs code)::
 
-    {"format": "dishctl-internal-model", "version": 1, "kind": "dish" | "sas" | "shs" | "zaz",
+    {"format": "dishctl-internal-model", "version": 1, "kind": <a name of dishctl.registry.MODELS>,
      "config": "<JSON of the model's config>", "meta": "<JSON of ModelMeta>",
      "state": {parameter / buffer name: tensor}}
 
@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from dishctl.errors import ArtifactError, SchemaError
+from dishctl.registry import MODELS
 
 if TYPE_CHECKING:
     from dishctl.latent.base import InternalModel
@@ -105,13 +106,9 @@ def read_payload(path: str | Path, expect_kind: str | None = None) -> dict[str, 
 
 
 def load_model(path: str | Path, expect_kind: str | None = None) -> "InternalModel":
-    """Load any internal model written by `save_model` (dish, sas, shs, zaz)."""
-    from dishctl.latent.apiae import DishModel
-    from dishctl.latent.baselines import SASModel, SHSModel, ZAZModel
-
+    """Load any internal model written by `save_model` (a kind of `dishctl.registry.MODELS`)."""
     payload = read_payload(path, expect_kind)
-    classes = {c.kind: c for c in (DishModel, SASModel, SHSModel, ZAZModel)}
     kind = payload["kind"]
-    if kind not in classes:
+    if kind not in MODELS.names():
         raise SchemaError(f"{path}: unknown internal-model kind {kind!r}")
-    return classes[kind].from_payload(payload, source=str(path))
+    return MODELS.load(kind).from_payload(payload, source=str(path))

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dishctl.registry import DISH
+
 
 @dataclass
 class SyntheticSystem:
@@ -184,7 +186,7 @@ def open_loop_errors(model, system: SyntheticSystem, x_mean: np.ndarray, x_std: 
     err = np.zeros((n, K, system.n_x))
     for i in range(n):
         u = fut["a"][i, :K] if u_key == "a" else H[i, K - 1:2 * K - 1, None]
-        kw = {"h_hist": H[i, :K, None]} if model.kind == "dish" else {}
+        kw = {"h_hist": H[i, :K, None]} if model.kind == DISH else {}
         states = open_loop(model, S["x"][i, :K], u, particles, torch.Generator().manual_seed(seed + i),
                            noise=False, **kw)
         with torch.no_grad():

@@ -28,10 +28,10 @@ from torch import Tensor
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
 from dishctl.latent.base import InternalModel
-from dishctl.latent.baselines import SASModel, SHSModel, ZAZModel
 from dishctl.latent.config import FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.rollouts import WindowSet
+from dishctl.registry import DISH, MODELS
 
 ProgressFn = Callable[..., None]
 
@@ -117,10 +117,9 @@ class WindowTensors:
 def make_model(cfg: FitLatentConfig, meta: ModelMeta, seed: int | None = None) -> InternalModel:
     """A fresh model of kind cfg.model (same dt for all)."""
     seed = cfg.seed if seed is None else seed
-    if cfg.model == "dish":
+    if cfg.model == DISH:
         return DishModel(cfg.apiae, meta, seed=seed)
-    cls = {"sas": SASModel, "shs": SHSModel, "zaz": ZAZModel}[cfg.model]
-    return cls(cfg.baseline, meta, dt=cfg.apiae.dt, seed=seed)
+    return MODELS.load(cfg.model)(cfg.baseline, meta, dt=cfg.apiae.dt, seed=seed)
 
 
 @dataclass
@@ -136,7 +135,7 @@ class FitResult:
 def _check_windows(ws: WindowSet, cfg: FitLatentConfig, what: str) -> None:
     if len(ws) == 0:
         raise DataError(f"{what}: no windows")
-    if cfg.model == "dish" and ws.K != cfg.apiae.K:
+    if cfg.model == DISH and ws.K != cfg.apiae.K:
         raise DataError(f"{what}: windows have K={ws.K} steps, the model is configured for K={cfg.apiae.K}")
     if abs(ws.dt - cfg.apiae.dt) > 1e-9:
         raise DataError(f"{what}: windows have dt={ws.dt} s, the model is configured for dt={cfg.apiae.dt} s")
@@ -165,7 +164,7 @@ def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: i
 def held_objective(model_kind: str, row: dict[str, float]) -> float:
     """The held-out quantity early stopping and the lr schedule minimise: minus the ELBO for DISH
     (nats/window), the held-out training loss for the baselines (their appendix losses)."""
-    return -row["held_elbo"] if model_kind == "dish" else row["held_loss"]
+    return -row["held_elbo"] if model_kind == DISH else row["held_loss"]
 
 
 @dataclass

@@ -8,11 +8,14 @@ navigation, first command applied.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated
 
 from pydantic import Field
 
 from dishctl._base import StrictModel
+from dishctl.registry import DISH, MODELS, PLANNERS, TASKS
+
+ModelName = Annotated[str, MODELS.validator()]
 
 
 class PlannerConfig(StrictModel):
@@ -53,16 +56,16 @@ class ControllerConfig(StrictModel):
 class EvaluateConfig(StrictModel):
     """`dishctl evaluate`: trajectory following (Table Comp1 / Comp2) on the physics humanoid."""
 
-    models: list[Literal["dish", "sas", "shs", "zaz"]] = Field(
-        default_factory=lambda: ["dish", "sas", "shs", "zaz"],
+    models: list[ModelName] = Field(
+        default_factory=MODELS.names,
         description="Internal models to evaluate; those without an artifact for the iteration are skipped and reported.",
     )
     iterations: list[int] | None = Field(
         None, description="DISH iterations whose (policy, internal models) are rows of the tables, each model driving its own iteration's policy "
         "(DISH = 1, DISH+ = 2); None = every iteration 1..l that has the artifacts.",
     )
-    tasks: list[Literal["left", "straight", "right"]] = Field(
-        default_factory=lambda: ["left", "straight", "right"], description="Trajectory-following tasks (reference clips)."
+    tasks: list[Annotated[str, TASKS.validator()]] = Field(
+        default_factory=TASKS.names, description="Trajectory-following tasks (reference clips)."
     )
     episodes: int = Field(3, gt=0, description="Episodes per (model, task); the tables report mean and spread.")
     episode_s: float = Field(10.0, gt=0, description="Episode length in seconds.")
@@ -81,8 +84,8 @@ class NavigateConfig(StrictModel):
     """`dishctl navigate`: reach a goal through a map's obstacles with the navigation reward."""
 
     map: str = Field("bugtrap", description="Map YAML path, or a bare name resolved against configs/maps/.")
-    model: Literal["dish", "sas", "shs", "zaz"] = Field("dish", description="Internal model to plan with.")
-    planner_kind: Literal["particle", "greedy"] = Field("particle", description="'particle' = Algorithm 1 with the full horizon; 'greedy' = horizon of one step (no-planning baseline).")
+    model: ModelName = Field(DISH, description="Internal model to plan with.")
+    planner_kind: Annotated[str, PLANNERS.validator()] = Field("particle", description="'particle' = Algorithm 1 with the full horizon; 'greedy' = horizon of one step (no-planning baseline).")
     episodes: int = Field(1, gt=0, description="Episodes (seeds seed .. seed+episodes-1).")
     seed: int = Field(0, description="Base seed.")
     crash_penalty: float = Field(1e5, ge=0, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
@@ -108,7 +111,7 @@ class CommandPlannerConfig(StrictModel):
     Low-level Policy"): it follows each task's reference root path for K_plan dt = 5 s with
     r_k = -|p_ref_k - p_k|^2 on the internal model of iteration l-1, replanned at `replan_hz`."""
 
-    model: Literal["dish", "shs"] = Field("dish", description="Which iteration-(l-1) internal model plans h (a command-searching one).")
+    model: Annotated[str, MODELS.validator(control="h")] = Field(DISH, description="Which iteration-(l-1) internal model plans h (a command-searching one).")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(n_particles=128, n_infer=32, u_bound=1.5, n_paths_kept=0),
         description="Planner settings inside sampling. 128 particles (not the paper's 1024): on the same 41 planning problems from "

@@ -38,27 +38,27 @@ from dishctl.latent.base import InternalModel
 from dishctl.planning.config import EvaluateConfig
 from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
 from dishctl.planning.rewards import TrackingReward
+from dishctl.registry import DISH, SAS, SHS, ZAZ, task_index
 
-TASKS = {"left": 0, "straight": 1, "right": 2}
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
 
 # The paper's Table Comp1 (averages over the three tasks) and Table Comp2 (per task), metres;
 # keyed by (model, iteration); None where the paper reports F (the humanoid kept falling).
 PAPER_COMP1: dict[tuple[str, int], dict[str, float | None]] = {
-    ("dish", 1): {"recon": 0.3820, "ref_true": 0.1638, "plan_ref": 0.1576, "plan_true": 0.0930},
-    ("dish", 2): {"recon": 0.8414, "ref_true": 0.1452, "plan_ref": 0.1509, "plan_true": 0.1105},
-    ("sas", 1): {"recon": 0.1289, "ref_true": None, "plan_ref": 0.1771, "plan_true": None},
-    ("shs", 1): {"recon": 0.1393, "ref_true": 0.2226, "plan_ref": 0.1579, "plan_true": 0.2231},
-    ("zaz", 1): {"recon": 2.3351, "ref_true": None, "plan_ref": 0.2589, "plan_true": None},
+    (DISH, 1): {"recon": 0.3820, "ref_true": 0.1638, "plan_ref": 0.1576, "plan_true": 0.0930},
+    (DISH, 2): {"recon": 0.8414, "ref_true": 0.1452, "plan_ref": 0.1509, "plan_true": 0.1105},
+    (SAS, 1): {"recon": 0.1289, "ref_true": None, "plan_ref": 0.1771, "plan_true": None},
+    (SHS, 1): {"recon": 0.1393, "ref_true": 0.2226, "plan_ref": 0.1579, "plan_true": 0.2231},
+    (ZAZ, 1): {"recon": 2.3351, "ref_true": None, "plan_ref": 0.2589, "plan_true": None},
 }
 PAPER_COMP2: dict[tuple[str, int, str], dict[str, float | None]] = {
     (m, it, task): dict(zip(("ref_true", "plan_ref", "plan_true"), v))
     for (m, it), per_task in {
-        ("dish", 1): {"left": (0.1290, 0.1364, 0.0743), "straight": (0.2073, 0.1705, 0.1073), "right": (0.1550, 0.1661, 0.0974)},
-        ("dish", 2): {"left": (0.1466, 0.1704, 0.1223), "straight": (0.1177, 0.1075, 0.1177), "right": (0.1711, 0.1747, 0.0988)},
-        ("sas", 1): {"left": (None, 0.2474, None), "straight": (None, 0.0660, None), "right": (None, 0.2178, None)},
-        ("shs", 1): {"left": (0.2525, 0.2036, 0.3167), "straight": (0.1385, 0.0561, 0.1280), "right": (0.2767, 0.2140, 0.2247)},
-        ("zaz", 1): {"left": (None, 0.2731, None), "straight": (None, 0.1994, None), "right": (None, 0.3044, None)},
+        (DISH, 1): {"left": (0.1290, 0.1364, 0.0743), "straight": (0.2073, 0.1705, 0.1073), "right": (0.1550, 0.1661, 0.0974)},
+        (DISH, 2): {"left": (0.1466, 0.1704, 0.1223), "straight": (0.1177, 0.1075, 0.1177), "right": (0.1711, 0.1747, 0.0988)},
+        (SAS, 1): {"left": (None, 0.2474, None), "straight": (None, 0.0660, None), "right": (None, 0.2178, None)},
+        (SHS, 1): {"left": (0.2525, 0.2036, 0.3167), "straight": (0.1385, 0.0561, 0.1280), "right": (0.2767, 0.2140, 0.2247)},
+        (ZAZ, 1): {"left": (None, 0.2731, None), "straight": (None, 0.1994, None), "right": (None, 0.3044, None)},
     }.items()
     for task, v in per_task.items()
 }
@@ -266,7 +266,7 @@ def evaluate_following(
     for name, model in models.items():
         for task in cfg.tasks:
             for e in range(cfg.episodes):
-                seed = cfg.seed + 1000 * TASKS[task] + e
+                seed = cfg.seed + 1000 * task_index(task) + e
                 plant, ref, ref_dt = make_plant(name, task, seed)
                 res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed))
                 m, it = row_key(name)
@@ -377,7 +377,7 @@ def humanoid_following(
 
     def make_plant(name: str, task: str, seed: int):
         phase = float(np.random.default_rng(seed).random())
-        obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=TASKS[task], phase=phase)
+        obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=task_index(task), phase=phase)
         ref = reference_path(env, ref_len, ref_dt)
         control = models[name].control
         act = policy[name] if isinstance(policy, dict) else policy

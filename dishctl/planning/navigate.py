@@ -23,11 +23,22 @@ from dishctl.planning.config import NavigateConfig, PlannerConfig
 from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
 from dishctl.planning.maps import BoxObstacle, CylinderObstacle, MapSpec, WallObstacle
 from dishctl.planning.rewards import navigation_reward
+from dishctl.registry import PLANNERS
+
+
+def particle_planner(cfg: PlannerConfig) -> PlannerConfig:
+    """Algorithm 1 as configured."""
+    return cfg
+
+
+def greedy_planner(cfg: PlannerConfig) -> PlannerConfig:
+    """The one-step greedy form of the planner (the no-planning baseline)."""
+    return cfg.greedy()
 
 
 def planner_config(cfg: NavigateConfig) -> PlannerConfig:
-    """The planner of `cfg.planner_kind`: Algorithm 1 as configured, or its one-step greedy form."""
-    return cfg.planner.greedy() if cfg.planner_kind == "greedy" else cfg.planner
+    """The planner of `cfg.planner_kind` (`dishctl.registry.PLANNERS`)."""
+    return PLANNERS.load(cfg.planner_kind)(cfg.planner)
 
 
 def run_navigation_episode(

@@ -72,18 +72,3 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, float]]:
                     "reward_per_step": float(np.nanmean([r["reward_per_step"] for r in rs])),
                     "speed_mean": float(np.nanmean([r["speed"] for r in rs]))})
     return out
-
-
-def load_act(policy: str | Path) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """act(s (197,), h (n_h,)) -> a (36,) raw DeepMimic action, deterministic mean, for
-    'deepmimic:<name>' (ignores h) or an imitate checkpoint file / folder holding latest.pt
-    (an imitate artifact's folder)."""
-    text = str(policy)
-    if text.startswith("deepmimic:"):
-        from dishctl.rl import deepmimic
-
-        actor = deepmimic.load_actor(text)
-        return lambda s, h: actor.act(s)
-    from dishctl.rl.checkpoint import load_policy
-
-    return load_policy(policy).act

@@ -2,8 +2,9 @@
 
 A *policy function* maps (s (197,), h (n_h,)) to a (36,), the raw DeepMimic action (PD targets).
 DeepMimic's converted policies ignore h; DISH's low-level policy pi(a | s, h) uses it. Loaders turn a
-policy spec into such a function: 'deepmimic:<name>' is built in, other schemes (imitate artifacts)
-are registered by whoever owns them (`register_policy_loader`) or passed in directly.
+policy reference into such a function: the sources of `dishctl.registry.POLICY_SOURCES` that name
+a file ('deepmimic:<name>', an imitate checkpoint); imitate artifacts are resolved to their checkpoint
+by the stages, which own the artifact store.
 
 Per episode we report what the issue asks for: seconds survived, whether it fell, the mean
 imitation reward per control step, the distance walked (net horizontal displacement of the root)
@@ -22,17 +23,9 @@ from typing import Any, Callable
 import numpy as np
 
 from dishctl.errors import ConfigError, NotBuiltError
+from dishctl.registry import POLICY_SOURCES, parse_policy
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (s (197,), h (n_h,)) -> a (36,)
-PolicyLoader = Callable[[str], PolicyFn]
-
-_LOADERS: dict[str, PolicyLoader] = {}
-
-
-def register_policy_loader(scheme: str, loader: PolicyLoader) -> None:
-    """Make `load_policy('<scheme>:<rest>')` call `loader('<scheme>:<rest>')`."""
-    _LOADERS[scheme] = loader
-
 
 @contextlib.contextmanager
 def c_stdout_to_stderr():
@@ -74,19 +67,24 @@ def deepmimic_policy(spec: str) -> PolicyFn:
     return act
 
 
-register_policy_loader("deepmimic", deepmimic_policy)
+def checkpoint_policy(path: str | Path) -> PolicyFn:
+    """The learned actor of an imitate checkpoint file (or a folder holding latest.pt), mean action."""
+    from dishctl.rl.checkpoint import load_policy as load_checkpoint_policy
+
+    return load_checkpoint_policy(path).act
 
 
 def load_policy(spec: str | PolicyFn) -> PolicyFn:
-    """A policy function from a spec: a callable passes through; 'scheme:rest' goes to the loader
-    registered for scheme (built in: 'deepmimic')."""
+    """A policy function from a spec: a callable passes through; 'deepmimic:<name>' and a checkpoint
+    file load through their `POLICY_SOURCES` entry."""
     if callable(spec):
         return spec
-    scheme = spec.split(":", 1)[0] if ":" in spec else None
-    if scheme in _LOADERS:
-        return _LOADERS[scheme](spec)
-    known = ", ".join(f"'{k}:...'" for k in sorted(_LOADERS))
-    raise ConfigError(f"policy {spec!r}: no loader for it (known: {known}; imitate artifacts are resolved by the play stage)")
+    ref = parse_policy(str(spec))
+    if ref.source == "artifact":
+        raise ConfigError(f"policy {spec!r}: no loader for it (known: {POLICY_SOURCES['deepmimic'].summary}; "
+                          f"{POLICY_SOURCES['checkpoint'].summary}; imitate artifacts are resolved by the stages)")
+    loader: Callable[[str], PolicyFn] = POLICY_SOURCES.load(ref.source)
+    return loader(ref.ref)
 
 
 def episode_phases(seed: int, episodes: int) -> np.ndarray:

@@ -31,9 +31,9 @@ from dishctl.rl.config import ImitateConfig
 from dishctl.rl.envs import EnvFacts, EnvSpec, env_facts
 from dishctl.rl.ppo import PPOLearner, build_batch
 from dishctl.rl.sampler import Segment, make_sampler
+from dishctl.registry import is_deepmimic
 
 LOG_NAME = "train_log.csv"
-DEEPMIMIC_PREFIX = "deepmimic:"
 
 # columns that depend on the machine's speed, not on the learning (left out of curve comparisons)
 TIMING_COLUMNS = ("wall_s", "samples_per_s", "iter_s", "sample_s", "update_s", "env_step_s", "plan_s", "restarts")
@@ -84,7 +84,7 @@ def apply_init(learner: PPOLearner, init: str | Path, n_h: int) -> dict[str, Any
     its critic copied to every task, normalisers carried over) or an imitate checkpoint / folder.
     Returns a description for the log / manifest."""
     text = str(init)
-    if text.startswith(DEEPMIMIC_PREFIX):
+    if is_deepmimic(text):
         from dishctl.rl import deepmimic
 
         t = deepmimic.warm_start_tensors(text, n_h=n_h)

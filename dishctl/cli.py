@@ -6,6 +6,7 @@ Every user mistake (a `DishError`) becomes one red line and a non-zero exit, nev
 from __future__ import annotations
 
 import ctypes
+import inspect
 import io
 import json
 import os
@@ -220,18 +221,14 @@ class RichProgress:
         self.bar.update(self.tasks[desc], completed=done, total=total, info=text)
 
 
-def _stage_module(name: str):
-    from stages._common import load_stage
-
-    return load_stage(name)
-
-
 def _print_result(command: str, res: Any) -> None:
     art = res.artifact
     if res.up_to_date:
         out.print(f"[green]up to date[/]: {art.id} (config and inputs unchanged; --force to rerun)")
     else:
         out.print(f"[green]done[/]: {art.id}")
+        if res.why and res.why != "new":
+            out.print(f"[yellow]reran[/] because {res.why}", highlight=False, soft_wrap=True)
     metrics = art.metrics
     if metrics:
         t = Table(title=f"{command} metrics", show_header=True)
@@ -259,84 +256,60 @@ def _flatten(d: dict[str, Any], prefix: str = "", limit: int = 60) -> dict[str, 
     return flat
 
 
-def _run_stage(command: str, module: str, config, run, iteration, seed, sets, force, device, root, **opts):
-    def go():
+def _run_stage(stage: Any, config: Optional[Path], run: Optional[str], iteration: int, seed: Optional[int],
+               sets: Optional[list[str]], force: bool, device: Optional[str], root: Optional[Path],
+               opts: dict[str, Any]) -> Any:
+    def go() -> Any:
+        from stages._common import run_stage
+
         cfg = load_run_config(config, run, seed, sets, device, root)
         _preflight(cfg, opts.get("video"))
         store = _store(cfg)
         with captured_c_output():
-            mod = _stage_module(module)
             with RichProgress() as progress:
-                res = mod.run(cfg, store, iteration=iteration, force=force, progress=progress, **opts)
-        _print_result(command, res)
+                res = run_stage(stage, cfg, store, iteration=iteration, force=force, progress=progress, **opts)
+        _print_result(stage.name, res)
         return res
 
     return _guard(go)
 
 
-@app.command()
-def imitate(
-    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
-    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    init: Optional[str] = typer.Option(None, "--init", help="Warm start: deepmimic:<name> or an imitate artifact id."),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an interrupted run from its last checkpoint."),
-    backend: Optional[str] = typer.Option(None, "--backend", help="Sampling backend: local or ray."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with --backend ray)."),
-) -> None:
-    """Train the command-conditioned low-level policy pi(a|s,h) with multi-task PPO (paper Sec. 3.3)."""
-    _run_stage("imitate", "imitate", config, run, iteration, seed, sets, force, device, root,
-               init=init, resume=resume, backend=backend, ray_address=ray_address)
+# Options every declared stage takes, as (parameter, annotation, typer option).
+_COMMON = (
+    ("config", Optional[Path], ConfigOpt), ("run", Optional[str], RunOpt), ("iteration", int, IterOpt),
+    ("seed", Optional[int], SeedOpt), ("sets", Optional[list[str]], SetOpt), ("force", bool, ForceOpt),
+    ("device", Optional[str], DeviceOpt), ("root", Optional[Path], RootOpt),
+)
 
 
-@app.command("collect-rollouts")
-def collect_rollouts(
-    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
-    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    policy: Optional[str] = typer.Option(None, "--policy", help="Imitate artifact id (default: this run's iteration)."),
-) -> None:
-    """Run the low-level policy under random commands h and write the rollout HDF5 the model trains on."""
-    _run_stage("collect-rollouts", "collect_rollouts", config, run, iteration, seed, sets, force, device, root,
-               policy=policy)
+def stage_command(stage: Any) -> Callable[..., None]:
+    """A typer command for a declared stage: the common options plus the stage's own."""
+    common = [name for name, _, _ in _COMMON]
+
+    def command(**kw: Any) -> None:
+        _run_stage(stage, *(kw.pop(n) for n in common), opts={k: v for k, v in kw.items()})
+
+    params = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=opt, annotation=ann) for n, ann, opt in _COMMON]
+    for o in stage.options:
+        flags = f"{o.flag}/{o.secondary}" if o.secondary else o.flag
+        ann = o.type if o.default is not None else Optional[o.type]
+        params.append(inspect.Parameter(o.param, inspect.Parameter.KEYWORD_ONLY, annotation=ann,
+                                        default=typer.Option(o.default, flags, help=o.help)))
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__doc__ = stage.summary
+    command.__name__ = stage.name.replace("-", "_")
+    return command
 
 
-@app.command("fit-latent")
-def fit_latent(
-    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
-    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    model: str = typer.Option("dish", "--model", help="dish (APIAE) or a baseline: sas, shs, zaz."),
-    rollouts: Optional[str] = typer.Option(None, "--rollouts", help="collect-rollouts artifact id (default: this iteration's)."),
-) -> None:
-    """Fit the internal model (APIAE latent SDE, or an ablation baseline) on collected rollouts."""
-    _run_stage("fit-latent", "fit_latent", config, run, iteration, seed, sets, force, device, root,
-               model=model, rollouts=rollouts)
+def add_stage_commands(target: typer.Typer) -> None:
+    """One command per declared stage (`stages._common.all_stages`)."""
+    from stages._common import all_stages
+
+    for stage in all_stages().values():
+        target.command(stage.name)(stage_command(stage))
 
 
-@app.command()
-def evaluate(
-    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
-    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-) -> None:
-    """Trajectory following with the hierarchical controller: Table Comp1 / Comp2 for every model."""
-    _run_stage("evaluate", "evaluate", config, run, iteration, seed, sets, force, device, root)
-
-
-@app.command()
-def navigate(
-    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, iteration: int = IterOpt,
-    seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-    device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    map_: str = typer.Option("bugtrap", "--map", help="Map YAML; bare names resolve against configs/maps/."),
-    planner: str = typer.Option("particle", "--planner", help="particle (Algorithm 1) or greedy (one-step horizon)."),
-    model: str = typer.Option("dish", "--model", help="Internal model to plan with: dish, sas, shs, zaz."),
-    video: Optional[Path] = typer.Option(None, "--video", help="Also render an mp4 with pybullet's camera."),
-) -> None:
-    """Navigate a map (bug trap, clutter) by planning commands in latent space; no retraining."""
-    _run_stage("navigate", "navigate", config, run, iteration, seed, sets, force, device, root,
-               map_name=map_, planner=planner, model=model, video=video)
+add_stage_commands(app)
 
 
 @app.command()
@@ -345,23 +318,32 @@ def pipeline(
     seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
     device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
     iterations: Optional[int] = typer.Option(None, "--iterations", "-L", min=1, help="L (default from config)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Only print the plan: each step up to date, or why it would run."),
 ) -> None:
     """Run the L-iteration DISH loop (Algorithm 2) as the same stage calls, resuming finished stages."""
-    def go():
+    def go() -> None:
+        from stages import pipeline as pl
+
         extra = list(sets or []) + ([f"iterations={iterations}"] if iterations is not None else [])
         cfg = load_run_config(config, run, seed, extra, device, root)  # validated: L is capped
-        _preflight(cfg)
         store = _store(cfg)
+        if dry_run:
+            t = Table(title=f"pipeline plan: run {cfg.run}, L = {cfg.iterations}", box=box.SIMPLE_HEAD)
+            t.add_column("step", no_wrap=True)
+            t.add_column("status", overflow="fold")
+            for label, what in pl.dry_run(cfg, store):
+                t.add_row(label, what)
+            out.print(t)
+            return
+        _preflight(cfg)
 
         def announce(step: str, res: Any) -> None:
             _print_result(step, res)
 
         with captured_c_output():
-            from stages.pipeline import run_pipeline
-
             with RichProgress() as progress:
-                run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
-                             on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))
+                pl.run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
+                                on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))
 
     _guard(go)
 
@@ -385,8 +367,9 @@ def play(
         cfg = load_run_config(config, None, None, sets, None, root)
         _preflight(cfg, video)
         with captured_c_output():
-            mod = _stage_module("play")
-            rows = mod.run(cfg, policy=policy, clip=clip, task=task, command=command, episodes=episodes,
+            from stages import play as play_stage
+
+            rows = play_stage.run(cfg, policy=policy, clip=clip, task=task, command=command, episodes=episodes,
                            seconds=seconds, seed=seed, video=video)
         if as_json:
             sys.stdout.write(json.dumps(rows, indent=2) + "\n")

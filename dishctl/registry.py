@@ -137,13 +137,13 @@ def _is_deepmimic(text: str) -> bool:
 
 
 def _is_checkpoint(text: str) -> bool:
-    return Path(text).is_file()
+    return Path(text).exists()
 
 
 POLICY_SOURCES = Registry("policy source", [
     Entry("deepmimic", "'deepmimic:<name>': a DeepMimic policy of pybullet_data, converted on the fly (ignores h)",
           "dishctl.rl.playback:deepmimic_policy", facts={"matches": _is_deepmimic}),
-    Entry("checkpoint", "an imitate checkpoint file (latest.pt)", "dishctl.rl.playback:checkpoint_policy",
+    Entry("checkpoint", "an imitate checkpoint file (latest.pt) or a folder holding one", "dishctl.rl.playback:checkpoint_policy",
           facts={"matches": _is_checkpoint}),
     Entry("artifact", "an imitate artifact id <run>/iter-<l>/imitate", facts={"matches": lambda text: True}),
 ])

@@ -9,42 +9,58 @@ from __future__ import annotations
 
 from typing import Any
 
+from dishctl.config import RunConfig
+from dishctl.configio import override
 from dishctl.errors import DataError
-from dishctl.latent.collect import PolicySpec, collect
-from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress, reuse_or_none
+from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._inputs import CHECKPOINT_FILE, policy_need
 
 ROLLOUTS_FILE = "rollouts.h5"
 
 
-def _seed(cfg: Any, stage: str, iteration: int) -> int:
-    fn = getattr(cfg, "stage_seed", None)
-    return fn(stage, iteration) if callable(fn) else int(getattr(cfg, "seed", 0))
+def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    need = policy_need(cfg.run, iteration, opts["policy"])
+    return [need] if need is not None else []
 
 
-def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
-        policy: str | None = None) -> StageResult:
-    cc = cfg.collect.model_copy(update={"seed": _seed(cfg, "collect-rollouts", iteration)})
-    key = ArtifactKey(run=cfg.run, iteration=iteration, stage="collect-rollouts")
-    if policy is not None and policy.startswith("deepmimic:"):
-        spec, inputs = PolicySpec("deepmimic", policy), []
-    else:
-        art = store.get(policy or ArtifactKey(cfg.run, iteration, "imitate"), stage="imitate")
-        spec, inputs = PolicySpec("checkpoint", str(art.file("latest.pt"))), [art]
-    stage_cfg = {"collect": cc.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"),
-                 "policy": policy if policy is not None and policy.startswith("deepmimic:") else "imitate"}
-    done = reuse_or_none(store, key, stage_cfg, inputs, force)
-    if done is not None:
-        return done
-    with store.writer(key, stage_cfg, inputs, seed=cc.seed, force=force) as w:
-        summary = collect(w.dir / ROLLOUTS_FILE, cc, spec, env_config=cfg.env, progress=progress)
-        if summary["n_windows"] == 0:  # nothing a model could train on: never finish (or replace) with it
-            raise DataError(f"collect-rollouts: {summary['n_episodes']} episodes gave 0 windows of K = {cc.K} model "
-                            f"steps (collect.episode_seconds = {cc.episode_seconds} s, {summary['n_fell']} fell); "
-                            "nothing was written")
-        w.metrics.update({k: (round(v, 2) if isinstance(v, float) else v) for k, v in summary.items()})
-        w.extra["policy"] = spec.to_dict() if not inputs else {"artifact": inputs[0].id}
-    lines = [f"rollouts: {w.artifact.path / ROLLOUTS_FILE}",
-             f"{summary['n_episodes']} episodes, {summary['n_steps']} steps, {summary['n_windows']} windows, "
-             f"{summary['n_fell']} fell"]
-    return StageResult(w.artifact, summary={"lines": lines})
+def _prepare(ctx: Ctx) -> Prepared:
+    cc = override(ctx.cfg.collect, {"seed": ctx.seed}, "collect")
+    ctx.state["collect"] = cc
+    inputs = [a for a in ctx.found.values() if a is not None]
+    policy = ctx.opts["policy"]
+    return Prepared({"collect": cc.model_dump(mode="json"), "env": ctx.cfg.env.model_dump(mode="json"),
+                     "policy": policy if not inputs else "imitate"}, inputs)
+
+
+def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    from dishctl.latent.collect import PolicySpec, collect
+
+    cc = ctx.state["collect"]
+    inputs = w.inputs
+    spec = (PolicySpec("checkpoint", str(inputs[0].file(CHECKPOINT_FILE))) if inputs
+            else PolicySpec("deepmimic", ctx.opts["policy"]))
+    summary = collect(w.dir / ROLLOUTS_FILE, cc, spec, env_config=ctx.cfg.env, progress=ctx.progress)
+    if summary["n_windows"] == 0:  # nothing a model could train on: never finish (or replace) with it
+        raise DataError(f"collect-rollouts: {summary['n_episodes']} episodes gave 0 windows of K = {cc.K} model "
+                        f"steps (collect.episode_seconds = {cc.episode_seconds} s, {summary['n_fell']} fell); "
+                        "nothing was written")
+    w.metrics.update({k: (round(v, 2) if isinstance(v, float) else v) for k, v in summary.items()})
+    w.extra["policy"] = spec.to_dict() if not inputs else {"artifact": inputs[0].id}
+    return [f"rollouts: {w.final / ROLLOUTS_FILE}",
+            f"{summary['n_episodes']} episodes, {summary['n_steps']} steps, {summary['n_windows']} windows, "
+            f"{summary['n_fell']} fell"]
+
+
+STAGE = Stage(
+    name="collect-rollouts", section="collect",
+    summary="Run the low-level policy under random commands h and write the rollout HDF5 the model trains on.",
+    key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "collect-rollouts"),
+    inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: "collect-rollouts",
+    options=(Option("policy", "--policy", help="Imitate artifact id or deepmimic:<name> (default: this run's iteration)."),),
+)
+
+
+def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
+        **opts: Any) -> StageResult:
+    return run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)

@@ -12,68 +12,108 @@ paths_<model>_iter<i>_<task>.png; the manifest metrics hold Table Comp1 keyed '<
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
-import torch
-
+from dishctl.config import RunConfig
+from dishctl.configio import override
 from dishctl.errors import ArtifactError, ConfigError
-from dishctl.planning.config import EvaluateConfig
-from dishctl.planning.evaluate import METRICS, fmt_cell, humanoid_following, row_label, write_report
-from dishctl.store import Artifact, ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress, reuse_or_none
-
-MODEL_FILE = "model.pt"
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._inputs import load_internal_model, make_env, policy_act, policy_need
 
 
-def model_file(art: Artifact) -> Path:
-    """The internal-model file of a fit-latent artifact ('model.pt', else its only *.pt that is
-    not a training checkpoint)."""
-    files = list(art.manifest.get("files", {}))
-    if MODEL_FILE in files:
-        return art.file(MODEL_FILE)
-    cands = [f for f in files if f.endswith(".pt") and not any(w in f for w in ("ckpt", "checkpoint", "state", "partial"))]
-    if len(cands) == 1:
-        return art.file(cands[0])
-    raise ArtifactError(f"artifact {art.id}: no internal-model file ({MODEL_FILE}) among {sorted(files)}")
+def _iterations(cfg: RunConfig, iteration: int) -> list[int]:
+    """The iterations whose (policy, models) are rows: `evaluate.iterations`, default 1..l."""
+    ec = cfg.evaluate
+    its = sorted(set(ec.iterations)) if ec.iterations else list(range(1, iteration + 1))
+    if its[0] < 1 or its[-1] > iteration:
+        raise ConfigError(f"evaluate.iterations {ec.iterations}: must lie in 1..{iteration} (evaluate --iter {iteration})")
+    return its
 
 
-def load_internal_model(art: Artifact, kind: str, device: str):
-    """Load the model of a fit-latent artifact, insisting on its kind (ArtifactError otherwise)."""
-    from dishctl.latent.io import load_model
-
-    if art.stage != "fit-latent":
-        raise ArtifactError(f"artifact {art.id} is a {art.stage!r} artifact, expected 'fit-latent'")
-    return load_model(model_file(art), expect_kind=kind).to(device).eval()
-
-
-def resolve_policy(store: ArtifactStore, run: str, iteration: int, policy: str | None):
-    """(policy function, input artifacts): the run's imitate artifact of this iteration, another
-    imitate artifact id, or 'deepmimic:<name>' (a DeepMimic policy, which ignores h)."""
-    if policy is not None and policy.startswith("deepmimic:"):
-        from dishctl.rl.playback import load_policy
-
-        return load_policy(policy), []
-    from dishctl.rl.checkpoint import load_policy
-
-    art = store.get(policy or ArtifactKey(run, iteration, "imitate"), stage="imitate")
-    return load_policy(art.file("latest.pt")).act, [art]
+def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    """Per row iteration i: its policy (--policy replaces iteration l's only; only l's is required)
+    and every model of `evaluate.models` that has an artifact (the others are skipped, listed)."""
+    needs = []
+    for it in _iterations(cfg, iteration):
+        need = policy_need(cfg.run, it, opts["policy"] if it == iteration else None, optional=it != iteration)
+        if need is not None:
+            needs.append(need)
+        needs += [Need(f"{kind}@{it}", ArtifactKey(cfg.run, it, "fit-latent", kind), "fit-latent", optional=True)
+                  for kind in cfg.evaluate.models]
+    return needs
 
 
-def make_env(cfg: Any, seconds: float):
-    from dishctl.rl.playback import c_stdout_to_stderr
-    from dishctl.sim.config import EnvConfig
-    from dishctl.sim.env import HumanoidImitationEnv
+def _prepare(ctx: Ctx) -> Prepared:
+    """Everything that can be wrong with the inputs fails here, before any simulation."""
+    from dishctl.planning.evaluate import row_label
 
-    env_cfg = cfg.env if getattr(cfg, "env", None) is not None else EnvConfig()
-    env_cfg = env_cfg.model_copy(update={"episode_seconds": max(float(env_cfg.episode_seconds), seconds + 1.0)})
-    with c_stdout_to_stderr():
-        return HumanoidImitationEnv(env_cfg), env_cfg
+    cfg, l, policy = ctx.cfg, ctx.iteration, ctx.opts["policy"]
+    ec = override(cfg.evaluate, {"seed": ctx.seed, "planner.device": ctx.device}, "evaluate")
+    its = _iterations(cfg, l)
+    models, policies, skipped, inputs = {}, {}, {}, []
+    for it in its:
+        p_art = ctx.found.get(f"policy@{it}")
+        if p_art is None and (it != l or policy is None):
+            skipped.update({row_label(k, it): f"no artifact {ArtifactKey(cfg.run, it, 'imitate').id}" for k in ec.models})
+            continue
+        act = policy_act(policy if it == l else None, p_art)
+        found = []
+        for kind in ec.models:
+            art = ctx.found.get(f"{kind}@{it}")
+            if art is None:
+                skipped[row_label(kind, it)] = f"no artifact {ArtifactKey(cfg.run, it, 'fit-latent', kind).id}"
+                continue
+            models[(kind, it)], policies[(kind, it)] = load_internal_model(art, kind, ctx.device), act
+            found.append(art)
+        if found:
+            inputs += ([p_art] if p_art is not None else []) + found
+    if not models:
+        raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
+                            f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
+    ctx.state.update(evaluate=ec, models=models, policies=policies, skipped=skipped)
+    return Prepared({"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"),
+                     "policy": policy, "iterations": its}, inputs)
+
+
+def _reused(ctx: Ctx, art: Artifact) -> list[Any]:
+    m = json.loads(art.file("metrics.json").read_text())
+    return list(comp_tables(m["comp1"], m["comp2"]))
+
+
+def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    import torch
+
+    from dishctl.planning.evaluate import METRICS, humanoid_following, row_label, write_report
+
+    ec, skipped = ctx.state["evaluate"], ctx.state["skipped"]
+    torch.set_num_threads(ec.num_threads)
+    env = make_env(ctx.cfg, ec.episode_s)
+    try:
+        report = humanoid_following(ctx.state["models"], env, ctx.state["policies"], ec,
+                                    progress=lambda d, t, desc: ctx.progress(d, t, "evaluate", episode=desc))
+    finally:
+        env.close()
+    report.skipped.update(skipped)
+    write_report(report, w.dir, plots=ec.plots)
+    w.metrics.update(
+        comp1={row_label(r["model"], r["iteration"]):
+               {m: (None if (m in ("ref_true", "plan_true") and r["fell"]) else r[m]) for m in METRICS}
+               | {"falls": r["falls"], "episodes": r["episodes"]}
+               | {f"paper_{m}": r[f"paper_{m}"] for m in METRICS if r["in_paper"]} for r in report.comp1()},
+        skipped=skipped,
+    )
+    t1, t2 = comp_tables(report.comp1(), report.comp2())
+    lines: list[Any] = [t1, t2] + [f"skipped {k}: {v}" for k, v in skipped.items()]
+    lines.append(f"tables: {w.final / 'comp1.csv'}, {w.final / 'comp2.csv'}")
+    return lines
 
 
 def comp_tables(comp1: list[dict], comp2: list[dict]):
     """Rich tables of Comp1 (averaged over tasks) and Comp2 (per task)."""
     from rich.table import Table
+
+    from dishctl.planning.evaluate import METRICS, fmt_cell
 
     def paper(r: dict, metrics) -> list[str]:
         return ["F" if r.get(f"paper_{m}") is None else f"{r[f'paper_{m}']:.4f}" for m in metrics]
@@ -100,66 +140,16 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
     return t1, t2
 
 
-def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
-        policy: str | None = None) -> StageResult:
-    device = cfg.torch_device() if hasattr(cfg, "torch_device") else "cpu"
-    ec: EvaluateConfig = cfg.evaluate
-    seed = cfg.stage_seed("evaluate", iteration) if hasattr(cfg, "stage_seed") else ec.seed
-    ec = ec.model_copy(update={"seed": seed, "planner": ec.planner.model_copy(update={"device": device})})
+STAGE = Stage(
+    name="evaluate", section="evaluate",
+    summary="Trajectory following with the hierarchical controller: Table Comp1 / Comp2 for every model.",
+    key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "evaluate"),
+    inputs=_inputs, prepare=_prepare, body=_body, reused=_reused, seed_name=lambda o: "evaluate",
+    options=(Option("policy", "--policy", help="Policy of iteration l: an imitate artifact id or deepmimic:<name>."),),
+    pipeline=lambda cfg, L: [(L, {})] if cfg.pipeline.evaluate else [],
+)
 
-    its = sorted(set(ec.iterations)) if ec.iterations else list(range(1, iteration + 1))
-    if its[0] < 1 or its[-1] > iteration:
-        raise ConfigError(f"evaluate.iterations {ec.iterations}: must lie in 1..{iteration} (evaluate --iter {iteration})")
-    # everything that can be wrong with the inputs fails here, before any simulation
-    models, policies, skipped, inputs = {}, {}, {}, []
-    for it in its:
-        try:  # --policy replaces this iteration's policy only
-            act, p_inputs = resolve_policy(store, cfg.run, it, policy if it == iteration else None)
-        except ArtifactError:
-            if it == iteration:
-                raise
-            skipped.update({row_label(k, it): f"no artifact {ArtifactKey(cfg.run, it, 'imitate').id}" for k in ec.models})
-            continue
-        found = []
-        for kind in ec.models:
-            art = store.find(ArtifactKey(cfg.run, it, "fit-latent", kind))
-            if art is None:
-                skipped[row_label(kind, it)] = f"no artifact {ArtifactKey(cfg.run, it, 'fit-latent', kind).id}"
-                continue
-            models[(kind, it)], policies[(kind, it)] = load_internal_model(art, kind, device), act
-            found.append(art)
-        if found:
-            inputs += p_inputs + found
-    if not models:
-        raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
-                            f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
 
-    key = ArtifactKey(cfg.run, iteration, "evaluate")
-    stage_cfg = {"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"), "policy": policy,
-                 "iterations": its}
-    done = reuse_or_none(store, key, stage_cfg, inputs, force)
-    if done is not None:
-        m = json.loads(done.artifact.file("metrics.json").read_text())
-        done.summary = {"lines": list(comp_tables(m["comp1"], m["comp2"]))}
-        return done
-    torch.set_num_threads(ec.num_threads)
-    with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
-        env, _ = make_env(cfg, ec.episode_s)
-        try:
-            report = humanoid_following(models, env, policies, ec,
-                                        progress=lambda d, t, desc: progress(d, t, "evaluate", episode=desc))
-        finally:
-            env.close()
-        report.skipped.update(skipped)
-        write_report(report, w.dir, plots=ec.plots)
-        w.metrics.update(
-            comp1={row_label(r["model"], r["iteration"]):
-                   {m: (None if (m in ("ref_true", "plan_true") and r["fell"]) else r[m]) for m in METRICS}
-                   | {"falls": r["falls"], "episodes": r["episodes"]}
-                   | {f"paper_{m}": r[f"paper_{m}"] for m in METRICS if r["in_paper"]} for r in report.comp1()},
-            skipped=skipped,
-        )
-    t1, t2 = comp_tables(report.comp1(), report.comp2())
-    lines: list[Any] = [t1, t2] + [f"skipped {k}: {v}" for k, v in skipped.items()]
-    lines.append(f"tables: {w.artifact.path / 'comp1.csv'}, {w.artifact.path / 'comp2.csv'}")
-    return StageResult(w.artifact, summary={"lines": lines})
+def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
+        **opts: Any) -> StageResult:
+    return run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)

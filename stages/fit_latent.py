@@ -22,74 +22,80 @@ from typing import Any
 
 import numpy as np
 
-from dishctl.errors import ArtifactError
-from dishctl.latent.io import load_model
-from dishctl.latent.quality import quality_report
-from dishctl.latent.rollouts import read_episodes, read_windows
-from dishctl.latent.train import fit, plot_curve, plot_rollouts, write_curve_csv
-from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress, reuse_or_none
-
-MODEL_FILE = "model.pt"
+from dishctl.config import RunConfig
+from dishctl.configio import override
+from dishctl.registry import DISH, MODELS
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._inputs import MODEL_FILE
+from stages.collect_rollouts import ROLLOUTS_FILE
 
 
-def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
-        model: str = "dish", rollouts: str | None = None) -> StageResult:
-    from stages.collect_rollouts import ROLLOUTS_FILE, _seed
+def _model(opts: Opts) -> str:
+    return opts["model"] or DISH
 
-    device = cfg.torch_device() if hasattr(cfg, "torch_device") else "cpu"
-    fc = cfg.fit_latent.model_copy(update={"model": model, "seed": _seed(cfg, f"fit-latent-{model}", iteration),
-                                           "device": device})
-    fc = type(fc).model_validate(fc.model_dump())  # re-validate the overridden fields
-    roll = store.get(rollouts or ArtifactKey(cfg.run, iteration, "collect-rollouts"), stage="collect-rollouts")
-    inputs = [roll]
-    prev = None
-    if fc.warm_start and iteration >= 2:
-        prev_key = ArtifactKey(cfg.run, iteration - 1, "fit-latent", model)
-        try:
-            prev = store.get(prev_key, stage="fit-latent")
-        except ArtifactError as exc:
-            raise ArtifactError(f"{exc}; the warm start of iteration {iteration} needs it (fit it first, or "
-                                f"--set fit_latent.warm_start=false)") from None
-        inputs.append(prev)
-    key = ArtifactKey(run=cfg.run, iteration=iteration, stage="fit-latent", variant=model)
-    stage_cfg = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
-                 "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
-    stage_cfg["fit_latent"]["epochs"] = fc.epochs
-    done = reuse_or_none(store, key, stage_cfg, inputs, force)
-    if done is not None:
-        return done
-    with store.writer(key, stage_cfg, inputs, seed=fc.seed, force=force) as w:
-        ws = read_windows(roll.file(ROLLOUTS_FILE), K=fc.apiae.K)
-        # one held-out split for every model kind, so DISH and the baselines are judged on the same episodes
-        split_seed = _seed(cfg, "fit-latent-split", iteration)
-        train, held = ws.split_by_episode(fc.holdout_fraction, np.random.default_rng(split_seed))
-        if len(held) == 0:
-            held = train
-        init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
-        res = fit(train, held, fc, progress=progress, checkpoint=w.dir / "train_state.pt", model=init)
-        res.model.save(w.dir / MODEL_FILE)
-        write_curve_csv(res.curve, w.dir / "curve.csv")
-        plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")
-        held_eps = sorted(set(held.episode.tolist()))
-        episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
-        h_max = float(roll.manifest.get("config", {}).get("collect", {}).get("commands", {}).get("h_max", 1.5))
-        quality = quality_report(res.model, episodes, fc.apiae.K, fc.gait_hz, seed=fc.seed,
-                                 figure=w.dir / "latent.png", h_range=h_max, n_particles=fc.quality_particles,
-                                 title=f"{model}: held-out latent trajectories ({len(episodes)} episodes)")
-        yaw = plot_rollouts(res.model, held, w.dir / "rollouts.png", fc.plot_h, seconds=fc.plot_seconds,
-                            n_starts=fc.plot_rollouts, seed=fc.seed)
-        w.metrics.update(res.metrics)
-        w.metrics.update(quality)
-        w.metrics.update(yaw)
-        if prev is not None:
-            w.metrics["warm_start"] = prev.id
-        (w.dir / "MODEL_CARD.md").write_text(_model_card(key.id, roll, ws, fc, res, w.metrics, prev))
-        w.extra.update({"rollouts": roll.id, "policy": roll.manifest.get("extra", {}).get("policy"),
-                        "feature_set": ws.meta.feature_set, "held_out_episodes": held_eps,
-                        "warm_start": prev.id if prev is not None else None})
-    m = w.metrics
-    lines = [f"model: {w.artifact.path / MODEL_FILE}",
+
+def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    model = _model(opts)
+    needs = [Need("rollouts", opts["rollouts"] or ArtifactKey(cfg.run, iteration, "collect-rollouts"), "collect-rollouts")]
+    if cfg.fit_latent.warm_start and iteration >= 2:
+        needs.append(Need("warm_start", ArtifactKey(cfg.run, iteration - 1, "fit-latent", model), "fit-latent",
+                          remedy=f"the warm start of iteration {iteration} needs it (fit it first, or "
+                                 "--set fit_latent.warm_start=false)"))
+    return needs
+
+
+def _prepare(ctx: Ctx) -> Prepared:
+    fc = override(ctx.cfg.fit_latent, {"model": _model(ctx.opts), "seed": ctx.seed, "device": ctx.device}, "fit_latent")
+    ctx.state["fit"] = fc
+    config = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
+              "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
+    config["fit_latent"]["epochs"] = fc.epochs
+    return Prepared(config, [a for a in ctx.found.values() if a is not None])
+
+
+def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    from dishctl.latent.io import load_model
+    from dishctl.latent.quality import quality_report
+    from dishctl.latent.rollouts import read_episodes, read_windows
+    from dishctl.latent.train import fit, plot_curve, plot_rollouts, write_curve_csv
+
+    fc = ctx.state["fit"]
+    model = fc.model
+    roll, prev = ctx.input("rollouts"), ctx.found.get("warm_start")
+    ws = read_windows(roll.file(ROLLOUTS_FILE), K=fc.apiae.K)
+    # one held-out split for every model kind, so DISH and the baselines are judged on the same episodes
+    split_seed = ctx.cfg.stage_seed("fit-latent-split", ctx.iteration)
+    train, held = ws.split_by_episode(fc.holdout_fraction, np.random.default_rng(split_seed))
+    if len(held) == 0:
+        held = train
+    init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
+    res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init)
+    res.model.save(w.dir / MODEL_FILE)
+    write_curve_csv(res.curve, w.dir / "curve.csv")
+    plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")
+    held_eps = sorted(set(held.episode.tolist()))
+    episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
+    h_max = float(roll.manifest.get("config", {}).get("collect", {}).get("commands", {}).get("h_max", 1.5))
+    quality = quality_report(res.model, episodes, fc.apiae.K, fc.gait_hz, seed=fc.seed,
+                             figure=w.dir / "latent.png", h_range=h_max, n_particles=fc.quality_particles,
+                             title=f"{model}: held-out latent trajectories ({len(episodes)} episodes)")
+    yaw = plot_rollouts(res.model, held, w.dir / "rollouts.png", fc.plot_h, seconds=fc.plot_seconds,
+                        n_starts=fc.plot_rollouts, seed=fc.seed)
+    w.metrics.update(res.metrics)
+    w.metrics.update(quality)
+    w.metrics.update(yaw)
+    if prev is not None:
+        w.metrics["warm_start"] = prev.id
+    (w.dir / "MODEL_CARD.md").write_text(_model_card(w.key.id, roll, ws, fc, res, w.metrics, prev))
+    w.extra.update({"rollouts": roll.id, "policy": roll.manifest.get("extra", {}).get("policy"),
+                    "feature_set": ws.meta.feature_set, "held_out_episodes": held_eps,
+                    "warm_start": prev.id if prev is not None else None})
+    return _summary(w.metrics, fc, w.final / MODEL_FILE)
+
+
+def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
+    lines = [f"model: {model_path}",
              f"{m['epochs']} epochs (stopped by {m['stopped']}, best at {m['best_epoch']}); held-out recon RMS "
              f"{m['held_recon_rms']:.3f} (fraction of feature std), {m['held_recon_rms_raw']:.4f} raw; "
              f"median {m['windows_per_s_median']:.0f} windows/s"]
@@ -100,14 +106,32 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
             if f"root_err_{h}" in m]
     if errs:
         lines.append("open-loop root error on held-out episodes, " + "; ".join(errs))
-    return StageResult(w.artifact, summary={"lines": lines})
+    return lines
 
 
-def _model_card(aid: str, roll: Any, ws: Any, fc: Any, res: Any, m: dict[str, Any], prev: Any) -> str:
+STAGE = Stage(
+    name="fit-latent", section="fit_latent",
+    summary="Fit the internal model (APIAE latent SDE, or an ablation baseline) on collected rollouts.",
+    key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "fit-latent", _model(o)),
+    inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: f"fit-latent-{_model(o)}",
+    options=(
+        Option("model", "--model", DISH, "Internal model: " + MODELS.help() + "."),
+        Option("rollouts", "--rollouts", help="collect-rollouts artifact id (default: this iteration's)."),
+    ),
+    pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.models],
+)
+
+
+def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
+        **opts: Any) -> StageResult:
+    return run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)
+
+
+def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[str, Any], prev: Artifact | None) -> str:
     lines = [
         f"# internal model: {aid}",
         "",
-        f"Kind `{fc.model}` ({'APIAE latent SDE, n_z = %d' % fc.apiae.n_z if fc.model == 'dish' else 'ablation baseline'}), "
+        f"Kind `{fc.model}` ({f'APIAE latent SDE, n_z = {fc.apiae.n_z}' if fc.model == DISH else 'ablation baseline'}), "
         f"fitted by `dishctl fit-latent --model {fc.model}` on the rollouts `{roll.id}` "
         f"(policy: {roll.manifest.get('extra', {}).get('policy')}).",
         "",

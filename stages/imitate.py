@@ -14,91 +14,108 @@ import math
 import shutil
 from typing import Any
 
-from dishctl.errors import ConfigError
-from dishctl.planning.commander import CommandPlannerSpec
+from dishctl.config import RunConfig
+from dishctl.configio import override
+from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
-from dishctl.rl.train import DEEPMIMIC_PREFIX, train
-from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._inputs import CHECKPOINT_FILE, load_internal_model, model_file
 
 
-def _imitate_config(cfg: Any, iteration: int, backend: str | None, ray_address: str | None) -> ImitateConfig:
-    ic = getattr(cfg, "imitate", None)
-    if ic is None:
-        raise ConfigError("run config: has no 'imitate' section")
-    if not isinstance(ic, ImitateConfig):
-        ic = ImitateConfig.model_validate(ic.model_dump() if hasattr(ic, "model_dump") else ic)
-    update: dict[str, Any] = {"iteration": iteration}
-    if getattr(cfg, "seed", None) is not None:
-        update["seed"] = cfg.seed
-    sampler = ic.sampler
-    if backend is not None:
-        sampler = sampler.model_copy(update={"backend": backend})
-    if ray_address is not None:
-        sampler = sampler.model_copy(update={"ray_address": ray_address})
-    update["sampler"] = sampler
-    device = getattr(cfg, "device", None)
-    if device and device != "auto":
-        update["ppo"] = ic.ppo.model_copy(update={"device": device})
-    return ImitateConfig.model_validate({**ic.model_dump(), **{k: (v.model_dump() if hasattr(v, "model_dump") else v)
-                                                               for k, v in update.items()}})
+def _init(cfg: RunConfig, iteration: int, opts: Opts) -> str | None:
+    """The warm start: --init, else imitate.init at l = 1 and the policy of iteration l-1 from l = 2."""
+    if opts["init"] is not None:
+        return str(opts["init"])
+    return cfg.imitate.init if iteration == 1 else ArtifactKey(cfg.run, iteration - 1, "imitate").id
 
 
-def _command_planner(cfg: Any, store: ArtifactStore, iteration: int):
-    """(spec for the sampling workers, its config, the l-1 model artifact) at iteration >= 2."""
-    from dishctl.planning.config import CommandPlannerConfig
-    from stages.evaluate import load_internal_model, model_file
-
-    cp = getattr(cfg, "command_planner", None) or CommandPlannerConfig()
-    m_art = store.get(ArtifactKey(cfg.run, iteration - 1, "fit-latent", cp.model), stage="fit-latent")
-    load_internal_model(m_art, cp.model, "cpu")  # a wrong or corrupt model fails here, not in a worker
-    return CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id), cp, m_art
-
-
-def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
-        init: str | None = None, resume: bool = True, backend: str | None = None,
-        ray_address: str | None = None) -> StageResult:
-    ic = _imitate_config(cfg, iteration, backend, ray_address)
-    env_cfg = getattr(cfg, "env", None)
-    key = ArtifactKey(run=cfg.run, iteration=iteration, stage="imitate")
-    inputs = []
-    init_path = None
-    if init is None:
-        # from l = 2 on the policy of iteration l-1 is the warm start (imitate.init is iteration 1's)
-        init = ic.init if iteration == 1 else ArtifactKey(cfg.run, iteration - 1, "imitate").id
-    if init is not None and not init.startswith(DEEPMIMIC_PREFIX):
-        art = store.get(init, stage="imitate")
-        inputs.append(art)
-        init_path = art.file("latest.pt")
-    planner_spec, cp = None, None
+def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    init = _init(cfg, iteration, opts)
+    needs = [] if init is None or is_deepmimic(init) else [Need("init", init, "imitate")]
     if iteration >= 2:
-        planner_spec, cp, m_art = _command_planner(cfg, store, iteration)
-        inputs.append(m_art)
+        needs.append(Need("planner_model", ArtifactKey(cfg.run, iteration - 1, "fit-latent", cfg.command_planner.model),
+                          "fit-latent"))
+    return needs
+
+
+def _imitate_config(ctx: Ctx) -> ImitateConfig:
+    device = ctx.cfg.device
+    return override(ctx.cfg.imitate, {
+        "iteration": ctx.iteration, "seed": ctx.seed,
+        "sampler.backend": ctx.opts["backend"], "sampler.ray_address": ctx.opts["ray_address"],
+        # 'auto' leaves the learner's own device setting
+        "ppo.device": device if device != "auto" else None,
+    }, "imitate")
+
+
+def _prepare(ctx: Ctx) -> Prepared:
+    ic = _imitate_config(ctx)
+    ctx.state["imitate"] = ic
+    init = _init(ctx.cfg, ctx.iteration, ctx.opts)
     # total_samples and max_wall_s are left out of the identity: asking for more continues the same run
-    stage_cfg = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
-                 "env": env_cfg.model_dump(mode="json") if env_cfg is not None else None, "init": init}
-    if cp is not None:
-        stage_cfg["command_planner"] = cp.model_dump(mode="json")
-    done = store.up_to_date(key, stage_cfg, inputs) if not force else None
-    if done is not None and int(done.metrics.get("samples", 0)) >= ic.total_samples:
-        return StageResult(done, up_to_date=True)
-    with store.writer(key, stage_cfg, inputs, seed=ic.seed, force=force or done is not None) as w:
-        if done is not None and resume and not (w.dir / "latest.pt").is_file():
-            for name in done.manifest.get("files", {}):  # extend the finished run from its last checkpoint
-                shutil.copy2(done.path / name, w.dir / name)
-        res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg,
-                    command_planner=planner_spec)
-        row = res.last_row
-        w.metrics.update(
-            iterations=res.iteration, samples=res.samples, wall_s=round(res.wall_s, 1), worker_restarts=res.restarts,
-            **{k: row[k] for k in row if k.startswith(("return_t", "ep_len_s_t", "reward_per_step"))
-               and isinstance(row[k], float) and math.isfinite(row[k])},
-        )
-        if planner_spec is not None:
-            w.metrics["plan_share_of_sampling"] = round(float(row.get("plan_s", 0.0)) / max(float(row.get("sample_s", 1.0)), 1e-9), 4)
-            w.extra["commands"] = {"source": "planner", "internal_model": planner_spec.source, "warm_start": init,
-                                   "particles": cp.planner.n_particles, "horizon": cp.planner.horizon,
-                                   "replan_hz": cp.replan_hz}
-        else:
-            w.extra["commands"] = {"source": "w^T onehot(task)", "command_weights": list(ic.command_weights)}
-    return StageResult(w.artifact, summary={"lines": [f"log: {w.artifact.path / 'train_log.csv'}"]})
+    config: dict[str, Any] = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
+                              "env": ctx.cfg.env.model_dump(mode="json"), "init": init}
+    m_art = ctx.found.get("planner_model")
+    if m_art is not None:
+        from dishctl.planning.commander import CommandPlannerSpec
+
+        cp = ctx.cfg.command_planner
+        load_internal_model(m_art, cp.model, "cpu")  # a wrong or corrupt model fails here, not in a worker
+        ctx.state["planner"] = CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id)
+        config["command_planner"] = cp.model_dump(mode="json")
+    return Prepared(config, [a for a in ctx.found.values() if a is not None])
+
+
+def _finished(ctx: Ctx, art: Artifact) -> bool:
+    return int(art.metrics.get("samples", 0)) >= ctx.state["imitate"].total_samples
+
+
+def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    from dishctl.rl.train import train
+
+    ic: ImitateConfig = ctx.state["imitate"]
+    planner = ctx.state.get("planner")
+    resume = ctx.opts["resume"] is not False
+    if ctx.previous is not None and resume and not (w.dir / CHECKPOINT_FILE).is_file():
+        for name in ctx.previous.manifest.get("files", {}):  # extend the finished run from its last checkpoint
+            shutil.copy2(ctx.previous.path / name, w.dir / name)
+    init_art = ctx.found.get("init")
+    init = str(init_art.file(CHECKPOINT_FILE)) if init_art is not None else _init(ctx.cfg, ctx.iteration, ctx.opts)
+    res = train(ic, w.dir, init=init, resume=resume, progress=ctx.progress, env_config=ctx.cfg.env,
+                command_planner=planner)
+    row = res.last_row
+    w.metrics.update(
+        iterations=res.iteration, samples=res.samples, wall_s=round(res.wall_s, 1), worker_restarts=res.restarts,
+        **{k: row[k] for k in row if k.startswith(("return_t", "ep_len_s_t", "reward_per_step"))
+           and isinstance(row[k], float) and math.isfinite(row[k])},
+    )
+    if planner is not None:
+        cp = ctx.cfg.command_planner
+        w.metrics["plan_share_of_sampling"] = round(float(row.get("plan_s", 0.0)) / max(float(row.get("sample_s", 1.0)), 1e-9), 4)
+        w.extra["commands"] = {"source": "planner", "internal_model": planner.source,
+                               "warm_start": _init(ctx.cfg, ctx.iteration, ctx.opts),
+                               "particles": cp.planner.n_particles, "horizon": cp.planner.horizon,
+                               "replan_hz": cp.replan_hz}
+    else:
+        w.extra["commands"] = {"source": "w^T onehot(task)", "command_weights": list(ic.command_weights)}
+    return [f"log: {w.final / 'train_log.csv'}"]
+
+
+STAGE = Stage(
+    name="imitate", section="imitate",
+    summary="Train the command-conditioned low-level policy pi(a|s,h) with multi-task PPO (paper Sec. 3.3).",
+    key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "imitate"),
+    inputs=_inputs, prepare=_prepare, body=_body, finished=_finished,
+    options=(
+        Option("init", "--init", help="Warm start: deepmimic:<name> or an imitate artifact id."),
+        Option("resume", "--resume", True, "Continue an interrupted run from its last checkpoint.", bool, "--no-resume"),
+        Option("backend", "--backend", help="Sampling backend: local or ray."),
+        Option("ray_address", "--ray-address", help="Ray cluster address (with --backend ray)."),
+    ),
+)
+
+
+def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
+        **opts: Any) -> StageResult:
+    return run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)

@@ -12,75 +12,107 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from dishctl.errors import ConfigError
+from dishctl.config import RunConfig
+from dishctl.configio import override
 from dishctl.planning.config import NavigateConfig
-from dishctl.planning.maps import load_map
-from dishctl.planning.navigate import humanoid_navigation, summarise, write_report
-from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress, reuse_or_none
-from stages.evaluate import load_internal_model, make_env, resolve_policy
-
-PLANNERS = {"particle": "particle", "pf": "particle", "greedy": "greedy"}
+from dishctl.registry import DISH, MODELS, PLANNERS
+from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._inputs import load_internal_model, make_env, policy_act, policy_need
 
 
-def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
-        map_name: str | None = None, planner: str | None = None, model: str | None = None,
-        video: str | Path | None = None, policy: str | None = None) -> StageResult:
-    nc: NavigateConfig = cfg.navigate
-    if planner is not None and planner not in PLANNERS:
-        raise ConfigError(f"--planner {planner!r}: expected 'particle' or 'greedy'")
-    device = cfg.torch_device() if hasattr(cfg, "torch_device") else "cpu"
-    seed = cfg.stage_seed("navigate", iteration) if hasattr(cfg, "stage_seed") else nc.seed
-    nc = nc.model_copy(update={
-        "map": map_name or nc.map, "model": model or nc.model, "seed": seed, "video": bool(video) or nc.video,
-        "planner_kind": PLANNERS[planner] if planner else nc.planner_kind,
-        "planner": nc.planner.model_copy(update={"device": device}),
-    })  # fmt: skip
-    if nc.model not in ("dish", "sas", "shs", "zaz"):
-        raise ConfigError(f"--model {nc.model!r}: expected dish, sas, shs or zaz")
+def _navigate_config(cfg: RunConfig, opts: Opts, seed: int | None = None, device: str | None = None) -> NavigateConfig:
+    """`navigate` with the command's --map, --model, --planner, --video (and the stage's seed and device)."""
+    planner = opts["planner"]
+    return override(cfg.navigate, {
+        "map": opts["map_name"], "model": opts["model"], "seed": seed, "video": True if opts["video"] else None,
+        "planner_kind": PLANNERS.canonical(planner) if planner else None, "planner.device": device,
+    }, "navigate")
 
-    # bad input fails here, before any simulation: the map, the policy, the model and its kind
+
+def _key(cfg: RunConfig, iteration: int, opts: Opts) -> ArtifactKey:
+    from dishctl.planning.maps import load_map
+
+    nc = _navigate_config(cfg, opts)
+    return ArtifactKey(cfg.run, iteration, "navigate", variant=f"{load_map(nc.map).name}-{nc.planner_kind}-{nc.model}")
+
+
+def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    nc = _navigate_config(cfg, opts)
+    need = policy_need(cfg.run, iteration, opts["policy"])
+    return ([need] if need is not None else []) + [
+        Need("model", ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), "fit-latent")]
+
+
+def _prepare(ctx: Ctx) -> Prepared:
+    """Bad input fails here, before any simulation: the map, the policy, the model and its kind."""
+    from dishctl.planning.maps import load_map
+
+    nc = _navigate_config(ctx.cfg, ctx.opts, ctx.seed, ctx.device)
     spec = load_map(nc.map)
-    act, inputs = resolve_policy(store, cfg.run, iteration, policy)
-    m_art = store.get(ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), stage="fit-latent")
-    internal = load_internal_model(m_art, nc.model, device)
-    inputs.append(m_art)
-
-    key = ArtifactKey(cfg.run, iteration, "navigate", variant=f"{spec.name}-{nc.planner_kind}-{nc.model}")
+    p_art = ctx.found.get(f"policy@{ctx.iteration}")
+    m_art = ctx.input("model")
+    ctx.state.update(navigate=nc, map=spec, act=policy_act(ctx.opts["policy"], p_art),
+                     model=load_internal_model(m_art, nc.model, ctx.device))
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
-    stage_cfg = {"navigate": {**nc.model_dump(mode="json"), "map": spec.name}, "map": spec.model_dump(mode="json"),
-                 "env": cfg.env.model_dump(mode="json"), "policy": policy}
-    done = reuse_or_none(store, key, stage_cfg, inputs, force)
-    if done is not None:
-        return done
-    torch.set_num_threads(nc.num_threads)
-    with store.writer(key, stage_cfg, inputs, seed=seed, force=force) as w:
-        env, _ = make_env(cfg, spec.time_limit)
-        try:
-            rows, results, frames = humanoid_navigation(
-                internal, env, act, spec, nc, video=nc.video,
-                progress=lambda d, t, desc: progress(d, t, desc),
-            )
-        finally:
-            env.close()
-        title = f"{spec.name}: {nc.model}, {nc.planner_kind} planner"
-        write_report(rows, results, spec, w.dir, title)
-        if nc.video and frames:
-            from dishctl.rl.playback import write_video
+    return Prepared({"navigate": {**nc.model_dump(mode="json"), "map": spec.name}, "map": spec.model_dump(mode="json"),
+                     "env": ctx.cfg.env.model_dump(mode="json"), "policy": ctx.opts["policy"]},
+                    ([p_art] if p_art is not None else []) + [m_art])
 
-            write_video(frames, w.dir / "navigate.mp4", fps=nc.video_fps)
-        w.metrics.update(summarise(rows))
-    lines = [f"plot: {w.artifact.path / 'navigate.png'}"]
-    mp4 = w.artifact.path / "navigate.mp4"
+
+def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    import torch
+
+    from dishctl.planning.navigate import humanoid_navigation, summarise, write_report
+
+    nc, spec = ctx.state["navigate"], ctx.state["map"]
+    torch.set_num_threads(nc.num_threads)
+    env = make_env(ctx.cfg, spec.time_limit)
+    try:
+        rows, results, frames = humanoid_navigation(ctx.state["model"], env, ctx.state["act"], spec, nc,
+                                                    video=nc.video, progress=lambda d, t, desc: ctx.progress(d, t, desc))
+    finally:
+        env.close()
+    write_report(rows, results, spec, w.dir, f"{spec.name}: {nc.model}, {nc.planner_kind} planner")
+    if nc.video and frames:
+        from dishctl.rl.playback import write_video
+
+        write_video(frames, w.dir / "navigate.mp4", fps=nc.video_fps)
+    w.metrics.update(summarise(rows))
+    return [f"plot: {w.final / 'navigate.png'}"]
+
+
+def _copy_video(res: StageResult, video: str | Path | None) -> StageResult:
+    """`--video <file>.mp4`: a copy of the artifact's video there as well."""
+    mp4 = res.artifact.path / "navigate.mp4"
     if video and mp4.is_file():
         target = Path(video)
         if target.suffix.lower() == ".mp4" and target.resolve() != mp4.resolve():
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(mp4, target)
-            lines.append(f"video: {target}")
+            res.summary.setdefault("lines", []).append(f"video: {target}")
         else:
-            lines.append(f"video: {mp4}")
-    return StageResult(w.artifact, summary={"lines": lines})
+            res.summary.setdefault("lines", []).append(f"video: {mp4}")
+    return res
+
+
+STAGE = Stage(
+    name="navigate", section="navigate",
+    summary="Navigate a map (bug trap, clutter) by planning commands in latent space; no retraining.",
+    key=_key, inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: "navigate",
+    options=(
+        Option("map_name", "--map", "bugtrap", "Map YAML; bare names resolve against configs/maps/."),
+        Option("planner", "--planner", "particle", "Planner: " + PLANNERS.help() + "."),
+        Option("model", "--model", DISH, "Internal model to plan with: " + MODELS.choices() + "."),
+        Option("video", "--video", None, "Also render an mp4 with pybullet's camera.", Path),
+        Option("policy", "--policy", help="Policy: an imitate artifact id or deepmimic:<name> (default: this iteration's)."),
+    ),
+    pipeline=lambda cfg, L: [(L, {"map_name": m}) for m in cfg.pipeline.maps],
+)
+
+
+def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
+        **opts: Any) -> StageResult:
+    res = run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)
+    return _copy_video(res, opts.get("video"))

@@ -14,24 +14,26 @@ from typing import Any, Callable
 
 import numpy as np
 
+from dishctl.config import RunConfig
 from dishctl.errors import ConfigError
+from dishctl.registry import DEEPMIMIC_PREFIX, TASKS, is_deepmimic, parse_policy, task_index
 from dishctl.rl import playback
 from dishctl.sim.config import EnvConfig
-from stages._common import no_progress
-
-TASK_NAMES = {"left": 0, "straight": 1, "right": 2}
+from dishctl.store import ArtifactStore
+from stages._common import ProgressFn, no_progress
+from stages._inputs import CHECKPOINT_FILE
 
 
 def _task_index(task: str | int | None, n_tasks: int) -> int | None:
     if task is None:
         return None
-    if isinstance(task, str) and task.lower() in TASK_NAMES:
-        t = TASK_NAMES[task.lower()]
+    if isinstance(task, str) and task.lower() in TASKS:
+        t = task_index(task.lower())
     else:
         try:
             t = int(task)
         except (TypeError, ValueError):
-            raise ConfigError(f"--task {task!r}: expected left, straight, right or a task index") from None
+            raise ConfigError(f"--task {task!r}: expected {TASKS.choices()} or a task index") from None
     if not 0 <= t < n_tasks:
         raise ConfigError(f"--task {task!r}: the env config has {n_tasks} task clips (0..{n_tasks - 1})")
     return t
@@ -39,24 +41,22 @@ def _task_index(task: str | int | None, n_tasks: int) -> int | None:
 
 def _default_clip(policy_spec: Any) -> str | None:
     """A DeepMimic policy imitates the clip it is named after (deepmimic:humanoid3d_walk)."""
-    if isinstance(policy_spec, str) and policy_spec.startswith("deepmimic:"):
-        return policy_spec.split(":", 1)[1] + ".txt"
+    if is_deepmimic(policy_spec):
+        return policy_spec[len(DEEPMIMIC_PREFIX):] + ".txt"
     return None
 
 
-def _resolve_policy(policy_spec: Any, store: Any) -> playback.PolicyFn:
-    if callable(policy_spec) or (isinstance(policy_spec, str) and policy_spec.startswith("deepmimic:")):
-        return playback.load_policy(policy_spec)
-    if isinstance(policy_spec, str) and Path(policy_spec).exists():
-        from dishctl.rl.checkpoint import load_policy
-
-        return load_policy(policy_spec).act
+def _resolve_policy(policy_spec: Any, store: ArtifactStore | None) -> playback.PolicyFn:
+    """A callable, or a reference of any `POLICY_SOURCES` kind (an artifact id needs `store`)."""
+    if callable(policy_spec):
+        return policy_spec
+    ref = parse_policy(str(policy_spec))
+    if ref.source != "artifact":
+        return playback.load_policy(ref.ref)
     if store is None:
         raise ConfigError(f"--policy {policy_spec!r}: not 'deepmimic:<name>' and no artifact store to look it up in")
-    from dishctl.rl.checkpoint import load_policy
-
     art = store.get(policy_spec, stage="imitate")
-    return load_policy(art.file("latest.pt")).act
+    return playback.load_policy(str(art.file(CHECKPOINT_FILE)))
 
 
 def play_env_config(
@@ -82,8 +82,8 @@ def run_play(
     seed: int = 0,
     video_path: str | Path | None = None,
     env_config: EnvConfig | None = None,
-    store: Any = None,
-    progress=no_progress,
+    store: ArtifactStore | None = None,
+    progress: ProgressFn = no_progress,
 ) -> list[dict[str, Any]]:
     """Run `episodes` episodes of at most `seconds` and return one dict per episode.
 
@@ -125,13 +125,12 @@ def run_play(
     return rows
 
 
-def run(cfg: Any, store: Any = None, *, policy: str = "deepmimic:humanoid3d_walk", clip: str | None = None,
-        task: str | None = None, command: float | None = None, episodes: int = 10, seconds: float = 20.0,
-        seed: int = 0, video: str | Path | None = None, progress=no_progress) -> list[dict[str, Any]]:
+def run(cfg: RunConfig, store: ArtifactStore | None = None, *, policy: str = "deepmimic:humanoid3d_walk",
+        clip: str | None = None, task: str | None = None, command: float | None = None, episodes: int = 10,
+        seconds: float = 20.0, seed: int = 0, video: str | Path | None = None,
+        progress: ProgressFn = no_progress) -> list[dict[str, Any]]:
     """The CLI entry: `run_play` with the run config's env section and artifact store."""
-    if store is None and not str(policy).startswith("deepmimic:"):
-        from dishctl.store import ArtifactStore
-
+    if store is None and not is_deepmimic(policy):
         store = ArtifactStore(cfg.artifact_root)
     return run_play(policy, clip=clip, task=task, command=command, episodes=episodes, seconds=seconds, seed=seed,
-                    video_path=video, env_config=getattr(cfg, "env", None), store=store, progress=progress)
+                    video_path=video, env_config=cfg.env, store=store, progress=progress)

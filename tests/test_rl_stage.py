@@ -1,8 +1,8 @@
 """The imitate stage end to end on the toy task: artifact, up-to-date short cut, extension."""
 
-from types import SimpleNamespace
-
 import torch
+
+from dishctl.config import RunConfig
 
 from dishctl.rl.train import read_log
 from dishctl.store import ArtifactStore
@@ -14,19 +14,19 @@ torch.set_num_threads(1)
 
 def test_imitate_stage_writes_resumable_artifact_and_extends(tmp_path):
     store = ArtifactStore(tmp_path / "artifacts")
-    cfg = SimpleNamespace(run="t", seed=3, device=None, env=None, imitate=toy_config(total_samples=2048))
+    cfg = RunConfig(run="t", seed=3, imitate=toy_config(total_samples=2048))
     res = imitate.run(cfg, store)
     art = res.artifact
     assert art.id == "t/iter-1/imitate" and art.metrics["samples"] == 2048
     assert {"latest.pt", "train_log.csv"} <= set(art.manifest["files"])
     assert imitate.run(cfg, store).up_to_date
     # more samples: the same run continues from its checkpoint instead of starting over
-    cfg2 = SimpleNamespace(**{**vars(cfg), "imitate": toy_config(total_samples=4096)})
+    cfg2 = cfg.model_copy(update={"imitate": toy_config(total_samples=4096)})
     res2 = imitate.run(cfg2, store)
     rows = read_log(res2.artifact.path / "train_log.csv")
     assert res2.artifact.metrics["samples"] == 4096 and [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
     # warm start from the artifact
-    cfg3 = SimpleNamespace(**{**vars(cfg), "run": "u"})
+    cfg3 = cfg.model_copy(update={"run": "u"})
     res3 = imitate.run(cfg3, store, init="t/iter-1/imitate")
     assert res3.artifact.manifest["inputs"][0]["id"] == "t/iter-1/imitate"
 
@@ -37,7 +37,7 @@ def test_imitate_iteration_2_names_the_missing_iteration_1_inputs(tmp_path):
     from dishctl.errors import ArtifactError
 
     store = ArtifactStore(tmp_path / "artifacts")
-    cfg = SimpleNamespace(run="t", seed=3, device=None, env=None, imitate=toy_config(total_samples=1024))
+    cfg = RunConfig(run="t", seed=3, imitate=toy_config(total_samples=1024))
     with pytest.raises(ArtifactError, match="t/iter-1/imitate"):  # the warm start of iteration 2
         imitate.run(cfg, store, iteration=2)
     imitate.run(cfg, store)

@@ -38,7 +38,10 @@ def _key(cfg: RunConfig, iteration: int, opts: Opts) -> ArtifactKey:
 
 
 def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
+    from dishctl.planning.maps import load_map
+
     nc = _navigate_config(cfg, opts)
+    load_map(nc.map)  # a bad map fails first, before any artifact is looked up
     need = policy_need(cfg.run, iteration, opts["policy"])
     return ([need] if need is not None else []) + [
         Need("model", ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), "fit-latent")]

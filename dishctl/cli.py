@@ -68,7 +68,7 @@ def _guard(fn: Callable[[], Any]) -> Any:
         _fail(exc)
     except KeyboardInterrupt:
         err.print("[yellow]interrupted[/]: finished work is kept; rerun the same command to resume")
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=130) from None
     except (typer.Exit, typer.Abort, SystemExit):
         raise
     except OSError as exc:  # a folder or file the user pointed at: unreadable, not a folder, disk full
@@ -76,14 +76,14 @@ def _guard(fn: Callable[[], Any]) -> Any:
             raise
         where = f"{exc.filename}: " if exc.filename else ""
         err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False, soft_wrap=True)
-        raise typer.Exit(code=2)
+        raise typer.Exit(code=2) from None
     except Exception as exc:  # noqa: BLE001  (a bug: one line for the user, the traceback with --verbose)
         if _STATE["verbose"]:
             raise
         first = (str(exc).strip().splitlines() or [""])[0][:300]
         err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {first} (rerun with --verbose for the traceback)",
                   highlight=False, soft_wrap=True)
-        raise typer.Exit(code=1)
+        raise typer.Exit(code=1) from None
 
 
 def _flush_c_stdio() -> None:

@@ -29,8 +29,8 @@ from pydantic import Field
 from dishctl._base import StrictModel
 from dishctl.configio import load_config
 from dishctl.latent.config import CollectConfig, FitLatentConfig
-from dishctl.registry import DISH, MODELS
 from dishctl.planning.config import CommandPlannerConfig, EvaluateConfig, NavigateConfig
+from dishctl.registry import DISH, MODELS
 from dishctl.rl.config import ImitateConfig
 from dishctl.sim.config import EnvConfig
 

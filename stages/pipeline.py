@@ -24,8 +24,7 @@ from typing import Callable
 from dishctl.config import RunConfig
 from dishctl.errors import ArtifactError, ConfigError, DataError
 from dishctl.store import ArtifactStore
-from stages._common import (Opts, ProgressFn, Stage, StageResult, all_stages, make_ctx, no_progress, prepare,
-                            run_stage, status)
+from stages._common import Opts, ProgressFn, Stage, StageResult, all_stages, make_ctx, no_progress, prepare, run_stage, status
 
 
 @dataclass(frozen=True)

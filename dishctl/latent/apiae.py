@@ -40,6 +40,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import APIAEConfig
 from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import BackwardRNN, GaussianDecoder, LocallyLinear
+from dishctl.particles import systematic_resample
 from dishctl.registry import DISH
 
 
@@ -64,17 +65,6 @@ class ElboResult:
     elbo_first: Tensor  # (B,) ELBO of the first pass (what R = 1 would report)
     ess: Tensor  # (B,) mean ESS of the last pass
     last: PassResult
-
-
-def systematic_resample(logw: Tensor, generator: torch.Generator | None) -> Tensor:
-    """Systematic resampling indices (B, L) from normalised log weights (B, L): one uniform per
-    window, L evenly spaced positions; lower variance than multinomial draws."""
-    B, L = logw.shape
-    cdf = torch.cumsum(logw.exp(), dim=1)
-    cdf[:, -1] = 1.0  # guard against round-off so every position finds a particle
-    u = torch.rand(B, 1, generator=generator, dtype=logw.dtype, device=logw.device)
-    pos = (u + torch.arange(L, dtype=logw.dtype, device=logw.device)) / L
-    return torch.searchsorted(cdf, pos).clamp_max_(L - 1)
 
 
 class DishModel(InternalModel):

@@ -44,7 +44,7 @@ def open_loop_root_error(model: InternalModel, episodes: Sequence[EpisodeSequenc
     idx = np.asarray(model.meta.root_motion_index)
     sign = np.asarray(model.meta.root_motion_sign)
     steps = [int(round(hs / dt)) for hs in horizons_s]
-    H = max(steps)
+    max(steps)
     hop = max(1, int(round(starts_every_s / dt)))
     gen = torch.Generator().manual_seed(int(seed))
     errs: dict[int, list[float]] = {s: [] for s in steps}

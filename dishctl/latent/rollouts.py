@@ -411,9 +411,8 @@ def read_episodes(path: str | Path, episodes: list[int] | np.ndarray | None = No
             T = (n - 1) // stride + 1
             frames = stride * np.arange(T)
 
-            def interval_mean(v: np.ndarray) -> np.ndarray:
+            def interval_mean(v: np.ndarray, t0: np.ndarray = frames[:-1]) -> np.ndarray:
                 c = np.concatenate([np.zeros((1, v.shape[1])), np.cumsum(v, axis=0)])
-                t0 = frames[:-1]
                 return ((c[t0 + stride] - c[t0]) / stride).astype(np.float32)
 
             out.append(EpisodeSequence(x=x[frames].astype(np.float32), h=interval_mean(h), a=interval_mean(a),

@@ -38,6 +38,36 @@ from dishctl.planning.geometry import Bounds2D, ObstacleSet
 MAPS_DIR = Path(__file__).resolve().parents[2] / "configs" / "maps"
 
 Point = tuple[float, float]
+# An oriented box in the plane: centre X, Y, full extents lx (along its own X), ly, yaw [rad].
+PlanarBox = tuple[float, float, float, float, float]
+
+
+class _ObstacleBase(StrictModel):
+    """What every obstacle type offers: its planar geometry (boxes and circles, for the planner's
+    signed distances), its static pybullet bodies, and its drawing on a top-down plot."""
+
+    height: float = Field(1.0, gt=0, description="Height [m] (scene only).")
+
+    def boxes(self) -> list[PlanarBox]:
+        return []
+
+    def circles(self) -> list[tuple[float, float, float]]:
+        """(X, Y, radius) of each circle."""
+        return []
+
+    def label(self) -> str:
+        return str(self.type)
+
+    def build(self, client: int) -> list[int]:
+        """Create the obstacle as static pybullet bodies in `client`; returns their ids."""
+        from dishctl.planning.scene import static_box, static_cylinder
+
+        return ([static_box(client, X, Y, yaw, lx, ly, self.height) for X, Y, lx, ly, yaw in self.boxes()]
+                + [static_cylinder(client, X, Y, r, self.height) for X, Y, r in self.circles()])
+
+    def draw(self, ax, inflate: float) -> None:  # noqa: ANN001  (a matplotlib Axes)
+        """The obstacle, and dashed its inflation by the body radius where that is drawn."""
+        raise NotImplementedError
 
 
 class BoundsSpec(StrictModel):
@@ -79,14 +109,25 @@ class GoalSpec(StrictModel):
     radius: float = Field(0.5, gt=0, description="Goal radius [m].")
 
 
-class BoxObstacle(StrictModel):
+class BoxObstacle(_ObstacleBase):
     """A box standing on the ground, rotated by yaw about the vertical."""
 
     type: Literal["box"]
     center: Point = Field(description="Centre (X, Y) [m].")
     size: Point = Field(description="Full extents along its own X and Y axes [m].")
     yaw_deg: float = Field(0.0, description="Rotation, degrees CCW.")
-    height: float = Field(1.0, gt=0, description="Height [m] (scene only).")
+
+    def boxes(self) -> list[PlanarBox]:
+        return [(*self.center, self.size[0], self.size[1], math.radians(self.yaw_deg))]
+
+    def draw(self, ax, inflate: float) -> None:  # noqa: ANN001
+        from matplotlib import patches
+        from matplotlib.transforms import Affine2D
+
+        lx, ly = self.size
+        r = patches.Rectangle((-lx / 2, -ly / 2), lx, ly, color="0.35")
+        r.set_transform(Affine2D().rotate_deg(self.yaw_deg).translate(*self.center) + ax.transData)
+        ax.add_patch(r)
 
     @field_validator("size")
     @classmethod
@@ -96,22 +137,41 @@ class BoxObstacle(StrictModel):
         return v
 
 
-class CylinderObstacle(StrictModel):
+class CylinderObstacle(_ObstacleBase):
     """A vertical cylinder (a circle in the plane)."""
 
     type: Literal["cylinder", "circle"]
     center: Point = Field(description="Centre (X, Y) [m].")
     radius: float = Field(gt=0, description="Radius [m].")
-    height: float = Field(1.0, gt=0, description="Height [m] (scene only).")
+
+    def circles(self) -> list[tuple[float, float, float]]:
+        return [(*self.center, self.radius)]
+
+    def draw(self, ax, inflate: float) -> None:  # noqa: ANN001
+        from matplotlib import patches
+
+        ax.add_patch(patches.Circle(self.center, self.radius, color="0.35"))
+        ax.add_patch(patches.Circle(self.center, self.radius + inflate, fill=False, ec="0.6", ls="--", lw=0.7))
 
 
-class WallObstacle(StrictModel):
+class WallObstacle(_ObstacleBase):
     """A polyline of thin walls, one wall per consecutive pair of points."""
 
     type: Literal["wall"]
     points: list[Point] = Field(min_length=2, description="Polyline vertices (X, Y) [m].")
     thickness: float = Field(0.1, gt=0, description="Wall thickness [m].")
-    height: float = Field(1.0, gt=0, description="Height [m] (scene only).")
+
+    def boxes(self) -> list[PlanarBox]:
+        """One box per segment, extended by half the thickness at both ends so corners close."""
+        out = []
+        for (x0, y0), (x1, y1) in zip(self.points[:-1], self.points[1:]):
+            length = math.hypot(x1 - x0, y1 - y0)
+            out.append(((x0 + x1) / 2, (y0 + y1) / 2, length + self.thickness, self.thickness, math.atan2(y1 - y0, x1 - x0)))
+        return out
+
+    def draw(self, ax, inflate: float) -> None:  # noqa: ANN001
+        xs, ys = zip(*self.points)
+        ax.plot(xs, ys, color="0.35", lw=max(2.0, 40 * self.thickness), solid_capstyle="butt")
 
 
 Obstacle = Annotated[Union[BoxObstacle, CylinderObstacle, WallObstacle], Field(discriminator="type")]
@@ -160,27 +220,23 @@ class MapSpec(StrictModel):
     def obstacle_set(self) -> ObstacleSet:
         """Pack the obstacles for batched signed distances (labels are `index:type`). Boxes and
         wall segments become oriented boxes, cylinders circles."""
-        circles, boxes, segments = [], [], []
-        lc, lb, ls = [], [], []
+        circles: list[list[float]] = []
+        boxes: list[list[float]] = []
+        lc: list[str] = []
+        lb: list[str] = []
         for j, ob in enumerate(self.obstacles):
-            if isinstance(ob, CylinderObstacle):
-                circles.append([*ob.center, ob.radius])
-                lc.append(f"{j}:{ob.type}")
-            elif isinstance(ob, BoxObstacle):
-                boxes.append([*ob.center, ob.size[0] / 2, ob.size[1] / 2, math.radians(ob.yaw_deg)])
-                lb.append(f"{j}:box")
-            else:
-                # one box per segment, extended by half the thickness at both ends so corners close:
-                # exactly the bodies scene.build_obstacles creates
-                for (x0, y0), (x1, y1) in zip(ob.points[:-1], ob.points[1:]):
-                    length = math.hypot(x1 - x0, y1 - y0)
-                    boxes.append([(x0 + x1) / 2, (y0 + y1) / 2, (length + ob.thickness) / 2, ob.thickness / 2, math.atan2(y1 - y0, x1 - x0)])
-                    lb.append(f"{j}:wall")
+            # exactly the bodies the scene creates (`_ObstacleBase.build`)
+            for X, Y, r in ob.circles():
+                circles.append([X, Y, r])
+                lc.append(f"{j}:{ob.label()}")
+            for X, Y, lx, ly, yaw in ob.boxes():
+                boxes.append([X, Y, lx / 2, ly / 2, yaw])
+                lb.append(f"{j}:{ob.label()}")
 
         def pack(rows, width):
             return torch.tensor(rows, dtype=torch.float32) if rows else torch.zeros(0, width)
 
-        return ObstacleSet(pack(circles, 3), pack(boxes, 5), pack(segments, 5), lc + lb + ls)
+        return ObstacleSet(pack(circles, 3), pack(boxes, 5), pack([], 5), lc + lb)
 
     def bounds2d(self) -> Bounds2D:
         b = self.bounds

@@ -21,7 +21,7 @@ import torch
 from dishctl.latent.base import InternalModel
 from dishctl.planning.config import NavigateConfig, PlannerConfig
 from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
-from dishctl.planning.maps import BoxObstacle, CylinderObstacle, MapSpec, WallObstacle
+from dishctl.planning.maps import MapSpec
 from dishctl.planning.rewards import navigation_reward
 from dishctl.registry import PLANNERS
 
@@ -102,22 +102,11 @@ def draw_map(ax, spec: MapSpec) -> None:
     import math
 
     from matplotlib import patches
-    from matplotlib.transforms import Affine2D
 
     b = spec.bounds
     ax.add_patch(patches.Rectangle((b.x_min, b.y_min), b.x_max - b.x_min, b.y_max - b.y_min, fill=False, ec="0.5", lw=1))
     for ob in spec.obstacles:
-        if isinstance(ob, CylinderObstacle):
-            ax.add_patch(patches.Circle(ob.center, ob.radius, color="0.35"))
-            ax.add_patch(patches.Circle(ob.center, ob.radius + spec.body_radius, fill=False, ec="0.6", ls="--", lw=0.7))
-        elif isinstance(ob, BoxObstacle):
-            lx, ly = ob.size
-            r = patches.Rectangle((-lx / 2, -ly / 2), lx, ly, color="0.35")
-            r.set_transform(Affine2D().rotate_deg(ob.yaw_deg).translate(*ob.center) + ax.transData)
-            ax.add_patch(r)
-        elif isinstance(ob, WallObstacle):
-            xs, ys = zip(*ob.points)
-            ax.plot(xs, ys, color="0.35", lw=max(2.0, 40 * ob.thickness), solid_capstyle="butt")
+        ob.draw(ax, spec.body_radius)
     ax.add_patch(patches.Circle((spec.goal.x, spec.goal.y), spec.goal.radius, color="tab:green", alpha=0.5))
     s = spec.start
     ax.plot(s.x, s.y, "ko", ms=5)

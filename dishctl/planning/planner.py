@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from dishctl.latent.base import InternalModel
+from dishctl.particles import systematic_resample as resample_rows
 from dishctl.planning.config import PlannerConfig
 from dishctl.planning.rewards import TaskReward
 
@@ -70,13 +71,7 @@ class Plan:
 
 def systematic_resample(logw: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
     """Indices (N,) drawn by systematic resampling from log-weights (N,) (normalised here)."""
-    n = logw.shape[0]
-    w = torch.exp(logw - torch.logsumexp(logw, 0))
-    cdf = torch.cumsum(w, 0)
-    cdf[-1] = 1.0  # guard against round-off leaving the last bin short
-    u0 = torch.rand((), generator=generator, device=logw.device)
-    pos = (u0 + torch.arange(n, device=logw.device, dtype=w.dtype)) / n
-    return torch.searchsorted(cdf, pos).clamp(max=n - 1)
+    return resample_rows((logw - torch.logsumexp(logw, 0)).unsqueeze(0), generator)[0]
 
 
 def shift_controls(u: np.ndarray, steps: float) -> np.ndarray:
@@ -132,7 +127,7 @@ class ParticlePlanner:
 
         Action-searching models (control 'a') are explored around their action mean a_mean with
         noise noise_scale * a_std per dimension (raw PD targets differ in scale per joint)."""
-        cfg, K, N = self.cfg, self.cfg.horizon, self.cfg.n_particles
+        cfg, K, _N = self.cfg, self.cfg.horizon, self.cfg.n_particles
         if nominal is None:
             u_nom = self._u_center.expand(K, self.n_u).clone()
         else:

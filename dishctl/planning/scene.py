@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 import pybullet as pb
 
-from dishctl.planning.maps import BoxObstacle, CylinderObstacle, MapSpec, WallObstacle
+from dishctl.planning.maps import MapSpec
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -31,7 +31,7 @@ def _world(X: float, Y: float, height: float) -> list[float]:
     return [float(X), float(height), -float(Y)]
 
 
-def _box(client: int, X: float, Y: float, yaw: float, lx: float, ly: float, height: float, rgba=_GREY) -> int:
+def static_box(client: int, X: float, Y: float, yaw: float, lx: float, ly: float, height: float, rgba=_GREY) -> int:
     """A static box of full extents lx (along its planar X), ly (planar Y), `height` (up)."""
     half = [0.5 * lx, 0.5 * height, 0.5 * ly]
     col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
@@ -39,7 +39,7 @@ def _box(client: int, X: float, Y: float, yaw: float, lx: float, ly: float, heig
     return pb.createMultiBody(0.0, col, vis, _world(X, Y, 0.5 * height), _yaw_quat(yaw), physicsClientId=client)
 
 
-def _cylinder(client: int, X: float, Y: float, r: float, height: float, rgba=_GREY, collide: bool = True) -> int:
+def static_cylinder(client: int, X: float, Y: float, r: float, height: float, rgba=_GREY, collide: bool = True) -> int:
     # pybullet cylinders run along their local z: turn local z onto world +y
     q = pb.getQuaternionFromEuler([-0.5 * math.pi, 0.0, 0.0])
     col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r, height=height, physicsClientId=client) if collide else -1
@@ -50,23 +50,12 @@ def _cylinder(client: int, X: float, Y: float, r: float, height: float, rgba=_GR
 def build_obstacles(client: int, spec: MapSpec) -> list[int]:
     """Create every obstacle of `spec` as static pybullet bodies; returns their body ids (a wall
     polyline gives one box per segment)."""
-    ids: list[int] = []
-    for ob in spec.obstacles:
-        if isinstance(ob, BoxObstacle):
-            ids.append(_box(client, *ob.center, math.radians(ob.yaw_deg), ob.size[0], ob.size[1], ob.height))
-        elif isinstance(ob, CylinderObstacle):
-            ids.append(_cylinder(client, *ob.center, ob.radius, ob.height))
-        elif isinstance(ob, WallObstacle):
-            for (x0, y0), (x1, y1) in zip(ob.points[:-1], ob.points[1:]):
-                length = math.hypot(x1 - x0, y1 - y0)
-                # extend by the thickness so consecutive segments close their corners
-                ids.append(_box(client, 0.5 * (x0 + x1), 0.5 * (y0 + y1), math.atan2(y1 - y0, x1 - x0), length + ob.thickness, ob.thickness, ob.height))
-    return ids
+    return [i for ob in spec.obstacles for i in ob.build(client)]
 
 
 def build_goal_marker(client: int, spec: MapSpec) -> int:
     """A visual-only disc at the goal (no collision shape)."""
-    return _cylinder(client, spec.goal.x, spec.goal.y, spec.goal.radius, 0.02, _GOAL, collide=False)
+    return static_cylinder(client, spec.goal.x, spec.goal.y, spec.goal.radius, 0.02, _GOAL, collide=False)
 
 
 def attach_map(env, spec: MapSpec, goal_marker: bool = True) -> list[int]:

@@ -7,7 +7,6 @@ Used by `benchmarks/yaw_by_command.py` and by `dishctl play`: the check that the
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np

@@ -27,26 +27,13 @@ import torch
 from dishctl.rl.config import NetworkConfig, OptimizerConfig, PPOConfig
 from dishctl.rl.envs import EnvFacts
 from dishctl.rl.networks import Actor, Critics, Normalizer
-from dishctl.rl.sampler import Segment
+from dishctl.rl.sampler import Segment, Steps, gaussian_logp
 
 
 @dataclass
-class Batch:
-    """Segments of all workers stacked along the env axis: arrays (N_env, T, ...) as in `Segment`;
+class Batch(Steps):
+    """Segments of all workers stacked along the env axis: arrays (N_env, T, ...) as in `Steps`;
     trunc_idx indexes (env, t) of the stacked arrays."""
-
-    s: np.ndarray
-    h: np.ndarray
-    task: np.ndarray
-    a_norm: np.ndarray
-    logp: np.ndarray
-    exp: np.ndarray
-    r: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    trunc_idx: np.ndarray
-    trunc_s: np.ndarray
-    s_last: np.ndarray
 
     @property
     def n(self) -> int:
@@ -227,8 +214,7 @@ class PPOLearner:
                     continue
                 ai = perm_e[(torch.arange(j * mb, (j + 1) * mb) % n_exp)].to(self.device)
                 mu = self.actor(s_n[ai], h[ai])
-                logp = (-0.5 / noise**2 * ((a_n[ai] - mu) ** 2).sum(-1)
-                        - 0.5 * mu.shape[-1] * math.log(2 * math.pi) - mu.shape[-1] * math.log(noise))
+                logp = gaussian_logp(a_n[ai] - mu, noise)
                 ratio = torch.exp(logp - old_logp[ai])
                 A = adv_t[ai]
                 pg = -torch.minimum(A * ratio, A * ratio.clamp(1 - cfg.ratio_clip, 1 + cfg.ratio_clip)).mean()

@@ -36,7 +36,7 @@ import math
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -64,15 +64,14 @@ def _one_line(exc: BaseException) -> str:
 
 
 @dataclass
-class Segment:
-    """n_steps steps of each of a worker's E environments (arrays shaped (E, T, ...)).
+class Steps:
+    """n_steps steps of E environments (arrays shaped (E, T, ...)).
 
     s (E,T,n_s) raw states; h (E,T,n_h) commands; task (E,T); a_norm (E,T,n_a) normalised actions;
     logp (E,T) log-density of a_norm under the sampling policy (exploratory steps only);
     exp (E,T) exploratory flags; r (E,T) rewards; terminated (E,T) fell; truncated (E,T) time limit;
     trunc_idx (M,2) (e,t) of truncated steps and trunc_s (M,n_s) their final states (bootstrap);
-    s_last (E,n_s) the states after the segment's last step (bootstrap when it is not an end);
-    episodes: finished episodes {'task','h','return','length','fell'}."""
+    s_last (E,n_s) the states after the segment's last step (bootstrap when it is not an end)."""
 
     s: np.ndarray
     h: np.ndarray
@@ -86,6 +85,13 @@ class Segment:
     trunc_idx: np.ndarray
     trunc_s: np.ndarray
     s_last: np.ndarray
+
+
+@dataclass
+class Segment(Steps):
+    """The `Steps` of one worker's E environments, plus the episodes they finished
+    ({'task','h','return','length','fell'}) and the worker's index."""
+
     episodes: list[dict]
     worker: int
     restart: int
@@ -106,10 +112,11 @@ def numpy_mlp_forward(params: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray
     return y
 
 
-def gaussian_logp(eps_scaled: np.ndarray, std: float) -> np.ndarray:
-    """log N(x; mu, std^2 I) for x - mu = eps_scaled, summed over the last axis (DeepMimic)."""
+def gaussian_logp(eps_scaled: Any, std: float) -> Any:
+    """log N(x; mu, std^2 I) for x - mu = eps_scaled (a numpy array or a torch tensor), summed over
+    the last axis (DeepMimic): what the sampler records and what the PPO ratio recomputes."""
     k = eps_scaled.shape[-1]
-    return -0.5 / std**2 * np.sum(eps_scaled**2, axis=-1) - 0.5 * k * math.log(2 * math.pi) - k * math.log(std)
+    return -0.5 / std**2 * (eps_scaled**2).sum(-1) - 0.5 * k * math.log(2 * math.pi) - k * math.log(std)
 
 
 class RolloutWorker:
@@ -338,7 +345,6 @@ class InlineSampler(Sampler):
 def _worker_main(conn, args: WorkerArgs) -> None:
     """Command loop of a local worker process: ('reseed', key) | ('sample', params, n) | ('close',)."""
     import sys
-
     import traceback
 
     if "torch" in sys.modules:  # only if some env code imported it: keep it to one thread
@@ -514,7 +520,7 @@ class LocalSampler(Sampler):
         return out  # type: ignore[return-value]
 
     def close(self) -> None:
-        for i, (p, c) in enumerate(zip(self.procs, self.conns)):
+        for c in self.conns:
             try:
                 c.send(("close",))
             except (OSError, BrokenPipeError, AttributeError):

@@ -25,13 +25,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from dishctl.errors import ArtifactError, ConfigError
+from dishctl.errors import ConfigError
+from dishctl.registry import is_deepmimic
 from dishctl.rl import checkpoint as ckpt
 from dishctl.rl.config import ImitateConfig
 from dishctl.rl.envs import EnvFacts, EnvSpec, env_facts
 from dishctl.rl.ppo import PPOLearner, build_batch
 from dishctl.rl.sampler import Segment, make_sampler
-from dishctl.registry import is_deepmimic
 
 LOG_NAME = "train_log.csv"
 
@@ -172,7 +172,7 @@ class _Evaluator:
             p0 = np.asarray(info["planar_pose"], dtype=np.float64)
             prev, yaw, path, k = p0, 0.0, 0.0, 0
             n = int(round(self.seconds / self.env.dt))
-            for k in range(1, n + 1):
+            for k in range(1, n + 1):  # noqa: B007  (k counts the steps survived, read after the loop)
                 xs = (np.asarray(s, np.float64) - s_mean) / s_std
                 if math.isfinite(learner.s_norm.clip):
                     xs = np.clip(xs, -learner.s_norm.clip, learner.s_norm.clip)

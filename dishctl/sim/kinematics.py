@@ -55,7 +55,7 @@ def load_humanoid(client: int, self_collision: bool = True, friction: float = 0.
     for j in range(-1, N_L):
         pb.changeDynamics(body, j, lateralFriction=friction, physicsClientId=client)
     pb.changeDynamics(body, -1, linearDamping=0, angularDamping=0, physicsClientId=client)
-    for j, dof in zip(layout.JOINT_INDICES, layout.JOINT_DOFS):
+    for j, _dof in zip(layout.JOINT_INDICES, layout.JOINT_DOFS):
         j = int(j)
         pb.setJointMotorControl2(
             body, j, pb.POSITION_CONTROL, targetPosition=0, positionGain=0, targetVelocity=0, force=0,

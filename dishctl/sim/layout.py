@@ -139,7 +139,7 @@ def action_from_pose(joint_coords: np.ndarray) -> np.ndarray:
     from dishctl.sim._quat import quat_log
 
     a = np.zeros(ACTION_SIZE)
-    for k, (off, dof) in enumerate(zip(JOINT_OFFSETS, JOINT_DOFS)):
+    for _k, (off, dof) in enumerate(zip(JOINT_OFFSETS, JOINT_DOFS)):
         if dof == 4:
             r = quat_log(joint_coords[off : off + 4])
             angle = float(np.linalg.norm(r))

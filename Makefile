@@ -4,7 +4,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install demo test bench clean
+.PHONY: install demo lint test bench clean
 
 $(BIN)/dishctl: pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
@@ -19,7 +19,12 @@ install: $(BIN)/dishctl
 demo: install
 	$(BIN)/dishctl pipeline --config configs/smoke.yaml --run smoke
 
-test: install
+# ruff (lint) over the library and the stages; mypy over the modules listed in pyproject.toml
+lint: install
+	$(BIN)/ruff check dishctl stages
+	$(BIN)/mypy
+
+test: install lint
 	$(BIN)/python -m pytest -q
 
 bench: install

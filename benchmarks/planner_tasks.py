@@ -54,6 +54,8 @@ def main(argv=None):
     ap.add_argument("--particles", type=int, default=1024)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", default="runs/planner_tasks")
+    ap.add_argument("--maps", nargs="+", default=["bugtrap", "cluttered"])
+    ap.add_argument("--no-follow", action="store_true", help="skip the arc-following part")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -61,7 +63,7 @@ def main(argv=None):
     seeds = list(range(args.seeds))
     summary: dict = {"particles": args.particles, "seeds": seeds}
     t0 = time.perf_counter()
-    for map_name in ("bugtrap", "cluttered"):
+    for map_name in args.maps:
         summary[map_name] = {}
         for kind in ("particle", "greedy"):
             spec, rows, results = navigate(map_name, args.particles, seeds, kind == "greedy")
@@ -83,6 +85,9 @@ def main(argv=None):
             print(f"{map_name:10s} {kind:9s} success {s['successes']}/{s['episodes']}  time to goal {s['time_to_goal_mean']}  "
                   f"path {s['path_length_mean']}  min clearance {s['min_clearance']:.3f} m  collisions {s['collisions']}")
     model = UnicycleModel()
+    if args.no_follow:
+        (out / "results.json").write_text(json.dumps(summary, indent=2))
+        return
     summary["follow"] = {}
     follow_results = []
     for task, w in (("left", 0.5), ("straight", 0.0), ("right", -0.5)):

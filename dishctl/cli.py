@@ -367,6 +367,25 @@ def pipeline(
 
 
 @app.command()
+def report(
+    config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt, root: Optional[Path] = RootOpt,
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="Folder for report.md and fig/ (default <artifacts>/<run>/report)."),
+) -> None:
+    """Write report.md (Tables Comp1/Comp2 beside the paper's, navigation, the policy's yaw by
+    command, the models, and every number's lineage) from a run's finished artifacts."""
+
+    def go():
+        from dishctl.report import write_report
+
+        store = _store_at(root, config)
+        run_name = run or (load_run_config(config, None, None, None).run if config is not None else "reference")
+        path = write_report(store, run_name, out_dir)
+        out.print(f"report: {path}")
+
+    _guard(go)
+
+
+@app.command()
 def play(
     policy: str = typer.Option("deepmimic:humanoid3d_walk", "--policy", help="deepmimic:<name> or an imitate artifact id."),
     clip: Optional[str] = typer.Option(None, "--clip", help="Clip name or path to imitate (e.g. humanoid3d_walk)."),

@@ -36,8 +36,10 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import shutil
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -211,6 +213,14 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def invocation() -> str:
+    """The command line that is making an artifact, as a user would retype it."""
+    argv = list(sys.argv)
+    if argv and Path(argv[0]).name in ("dishctl", "__main__.py", "cli.py"):
+        return shlex.join(["dishctl", *argv[1:]])
+    return shlex.join([Path(argv[0]).name if argv else "python", *argv[1:]])
+
+
 def git_commit() -> str | None:
     try:
         out = subprocess.run(
@@ -349,6 +359,7 @@ class StageWriter:
             "dishctl_version": __version__,
             "git_commit": git_commit(),
             "seed": self.seed,
+            "command": invocation(),
             "started": self.started,
             "finished": _now(),
             "metrics": _to_jsonable(self.metrics),

@@ -46,6 +46,27 @@ def test_smoke_pipeline_end_to_end_then_up_to_date(tmp_path):
     verify = _dishctl("artifacts", "verify", "--artifacts", str(root), cwd=REPO)
     assert verify.returncode == 0 and "0 corrupt" in verify.stdout
 
+    # the report reads every table from these artifacts and names each one's lineage
+    rep = _dishctl("report", "--run", "e2e", "--artifacts", str(root), cwd=REPO)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    md = (root / "e2e" / "report" / "report.md").read_text()
+    comp1 = json.loads((root / "e2e" / "iter-1" / "evaluate" / "metrics.json").read_text())["comp1"]
+    dish = next(r for r in comp1 if r["model"] == "dish")
+    row = next(ln for ln in md.splitlines() if ln.startswith("| DISH |"))
+    assert f"| {dish['episodes']} | {dish['falls']} |" in row and f"{dish['plan_ref']:.3f}" in row
+    assert "0.158" in row  # the paper's DISH plan-ref beside ours
+    assert "`e2e/iter-1/navigate-bugtrap-particle-dish`" in md and "## 5. Lineage" in md
+    assert "`dishctl pipeline --config" in md  # the command recorded in the manifests
+    figs = [ln.split("](")[1].rstrip(")") for ln in md.splitlines() if ln.startswith("![")]
+    assert figs and all((root / "e2e" / "report" / f).is_file() for f in figs)  # linked in place
+    away = _dishctl("report", "--run", "e2e", "--artifacts", str(root), "--out", str(tmp_path / "rep"), cwd=REPO)
+    assert away.returncode == 0, away.stderr[-2000:]
+    figs = [ln.split("](")[1].rstrip(")") for ln in (tmp_path / "rep" / "report.md").read_text().splitlines()
+            if ln.startswith("![")]
+    assert figs and all(f.startswith("fig/") and (tmp_path / "rep" / f).is_file() for f in figs)  # copied
+    missing = _dishctl("report", "--run", "nope", "--artifacts", str(root), cwd=REPO)
+    assert missing.returncode != 0 and "run 'nope' has no finished artifacts" in missing.stderr
+
 
 def test_stage_input_errors_are_one_line(tmp_path):
     base = ["--config", str(REPO / "configs" / "smoke.yaml"), "--run", "empty", "--artifacts", str(tmp_path)]

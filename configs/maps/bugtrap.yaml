@@ -2,10 +2,17 @@
 # the character starting inside it. Planar frame: X = world x, Y = -world z, metres; yaw in
 # degrees CCW from +X seen from above.
 #
-# The corridor inside the U is 2 m wide: narrower than a walking U-turn of the humanoid (turn
-# radius about 0.9 m/s / 0.8 rad/s = 1.1 m, plus the 0.3 m body radius needs 2.9 m), so the only
-# way to the goal is to walk out through the opening, away from the goal, and around an arm.
-# Turning toward the goal inside the trap (what a greedy, one-step planner does) ends in a wall.
+# Sized for the humanoid (issue 14), from `benchmarks/turning_radius.py --policy
+# artifacts/reference/iter-1/imitate --commands -1.5 -1 -0.5 0.5 1 1.5 --episodes 6 --seconds 20`:
+# the reference walker's tightest turn within the planner's range (|h| <= u_bound = 1.5) is the
+# left turn at h = -1.5, radius 0.60 m at 0.76 m/s (72 deg/s); at the largest trained command
+# |h| = 1, 0.89 m (left) and 1.44 m (right). A U-turn with the 0.3 m body radius needs
+# 2 r + 0.6 = 1.81 m (2.38 m at |h| = 1). The corridor's clear width is 1.5 m (walls at y = +-0.8,
+# 0.1 m thick): too narrow to turn round inside at any command the planner may give, wide enough to
+# walk out straight (0.9 m of free width for the body's centre). So the only way to the goal is
+# out through the opening, away from the goal, and around an arm; turning toward the goal inside
+# the trap (what a greedy, one-step planner does) ends in a wall. For the analytic unicycle of
+# benchmarks/planner_tasks.py (0.9 m/s, 0.8 rad/s: r = 1.1 m) it is a trap all the more.
 name: bugtrap
 description: U-shaped trap open away from the goal; start inside, facing the opening.
 bounds: {x_min: -7.0, x_max: 9.0, y_min: -6.0, y_max: 6.0}
@@ -16,6 +23,6 @@ body_radius: 0.3
 obstacles:
   # the U: upper arm, closed end (toward the goal), lower arm; open toward -X
   - type: wall
-    points: [[-2.5, 1.0], [1.0, 1.0], [1.0, -1.0], [-2.5, -1.0]]
+    points: [[-2.5, 0.8], [1.0, 0.8], [1.0, -0.8], [-2.5, -0.8]]
     thickness: 0.1
     height: 1.0

@@ -89,11 +89,13 @@ class Registry:
 # control: what the planner searches, the command h or the 36-D action a.
 DISH, SAS, SHS, ZAZ = "dish", "sas", "shs", "zaz"
 MODELS = Registry("internal model", [
-    Entry(DISH, "APIAE latent SDE", "dishctl.latent.apiae:DishModel", facts={"control": "h"}),
-    Entry(SAS, "baseline: state-action-state", "dishctl.latent.baselines:SASModel", facts={"control": "a"}),
-    Entry(SHS, "baseline: state-command-state", "dishctl.latent.baselines:SHSModel", facts={"control": "h"}),
+    Entry(DISH, "APIAE latent SDE", "dishctl.latent.apiae:DishModel", facts={"control": "h", "display": "DISH"}),
+    Entry(SAS, "baseline: state-action-state", "dishctl.latent.baselines:SASModel",
+          facts={"control": "a", "display": "sas'"}),
+    Entry(SHS, "baseline: state-command-state", "dishctl.latent.baselines:SHSModel",
+          facts={"control": "h", "display": "shs'"}),
     Entry(ZAZ, "baseline: VAE latent + latent dynamics on actions", "dishctl.latent.baselines:ZAZModel",
-          facts={"control": "a"}),
+          facts={"control": "a", "display": "zaz'"}),
 ])
 
 # Planners of `navigate --planner`: how a `PlannerConfig` is turned into the planner that runs.

@@ -29,12 +29,14 @@ from typing import Any, Iterable
 from dishctl import __version__
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.planning.evaluate import PAPER_COMP1, PAPER_COMP2
+from dishctl.registry import DISH, MODELS
+from dishctl.registry import TASKS as TASK_NAMES
 from dishctl.store import _MAKES, Artifact, ArtifactStore, git_commit
 
-TASKS = ("left", "straight", "right")
+TASKS = tuple(TASK_NAMES.names())
 # The clips' own yaw rates (deg/s, left turn positive), measured from the reference motion.
 CLIP_YAW_DPS = {"left": 45.0, "straight": 0.0, "right": -43.0}
-MODEL_NAMES = {"dish": "DISH", "sas": "sas'", "shs": "shs'", "zaz": "zaz'"}
+MODEL_NAMES = {e.name: e.facts["display"] for e in MODELS}
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
 REPORT_DIR = "report"
 
@@ -60,7 +62,7 @@ def _table(header: list[str], rows: Iterable[list[Any]]) -> list[str]:
 
 def model_label(model: str, iteration: int) -> str:
     base = MODEL_NAMES.get(model, model)
-    if model == "dish":
+    if model == DISH:
         return "DISH" if iteration == 1 else ("DISH+" if iteration == 2 else f"DISH (L={iteration})")
     return base if iteration == 1 else f"{base} (L={iteration})"
 

@@ -149,7 +149,7 @@ class Report:
             evals = [r for r in log if r.get("eval_yaw_dps_t0") not in (None, "", "nan")]
             last = evals[-5:]
             cells = []
-            for t, task in enumerate(TASKS):
+            for t in range(len(TASKS)):
                 ys = [float(r[f"eval_yaw_dps_t{t}"]) for r in last]
                 vs = [float(r[f"eval_speed_t{t}"]) for r in last if r.get(f"eval_speed_t{t}") not in (None, "")]
                 cells.append(f"{_mean_std(ys, 1)} ({_f(_mean(vs), 2)} m/s)" if ys else "–")

@@ -287,7 +287,8 @@ def stage_command(stage: Any) -> Callable[..., None]:
     common = [name for name, _, _ in _COMMON]
 
     def command(**kw: Any) -> None:
-        _run_stage(stage, *(kw.pop(n) for n in common), opts={k: v for k, v in kw.items()})
+        given = {n: kw.pop(n) for n in common}
+        _run_stage(stage, opts=kw, **given)
 
     params = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=opt, annotation=ann) for n, ann, opt in _COMMON]
     for o in stage.options:

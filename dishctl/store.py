@@ -43,7 +43,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, List
 
 from pydantic import BaseModel
 
@@ -285,6 +285,7 @@ class StageWriter:
         for a in self.inputs:
             self.store.check(a)
         if self.final.exists():
+            why: str | None
             try:
                 old = self.store.find(self.key)
             except ArtifactError as exc:
@@ -320,13 +321,13 @@ class StageWriter:
             os.close(self._lock_fd)  # closing the descriptor releases the flock
             self._lock_fd = None
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # on an exception the partial folder stays for resumption; nothing looks complete
         try:
             if exc_type is None:
                 self._commit()
         finally:
             self._unlock()
-        return False  # on an exception the partial folder stays for resumption; nothing looks complete
 
     def _commit(self) -> None:
         try:
@@ -610,16 +611,16 @@ class ArtifactStore:
                 out.append(Entry(aid, "corrupt", path, problem=str(exc)))
         return out
 
-    def list(self) -> list[Entry]:
+    def list(self) -> List[Entry]:
         """Entries that unpack as (id, status, artifact-or-None)."""
         return self.entries()
 
-    def verify(self, aid: str | None = None) -> list[tuple[str, list[str]]]:
+    def verify(self, aid: str | None = None) -> List[tuple[str, List[str]]]:
         """Re-hash payloads. Returns (id, problems) per complete or corrupt artifact (empty = intact)."""
         _HASHED.clear()  # verify re-reads every byte, whatever this process saw before
         if aid:
             try:
-                arts: list[Any] = [self.get(aid, check=False)]
+                arts: List[Any] = [self.get(aid, check=False)]
             except (ArtifactError, SchemaError) as exc:
                 if not (self.root / aid.strip("/") / MANIFEST).is_file():
                     raise
@@ -635,9 +636,9 @@ class ArtifactStore:
         return results
 
     # ------------------------------------------------------------------ garbage collection
-    def replaced(self) -> list[Path]:
+    def replaced(self) -> List[Path]:
         """Folders of replaced artifacts kept aside (and leftovers of older dishctl versions)."""
-        out: list[Path] = []
+        out: List[Path] = []
         if not self.root.is_dir():
             return out
         for run in (p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -646,7 +647,7 @@ class ArtifactStore:
                 out += sorted(p for p in it.glob(".trash-*") if p.is_dir())
         return out
 
-    def gc(self, dry_run: bool = False) -> list[tuple[Path, int]]:
+    def gc(self, dry_run: bool = False) -> List[tuple[Path, int]]:
         """Delete the replaced artifacts kept aside; returns (folder, bytes) of each."""
         out = []
         for p in self.replaced():

@@ -117,8 +117,8 @@ class StageResult:
 
 
 def _default_prepare(ctx: Ctx) -> Prepared:
-    section = getattr(ctx.cfg, ctx.stage.section) if ctx.stage.section else None
-    config = {ctx.stage.section: section.model_dump(mode="json")} if section is not None else {}
+    name = ctx.stage.section
+    config = {name: getattr(ctx.cfg, name).model_dump(mode="json")} if name else {}
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 

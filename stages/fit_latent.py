@@ -48,7 +48,7 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 def _prepare(ctx: Ctx) -> Prepared:
     fc = override(ctx.cfg.fit_latent, {"model": _model(ctx.opts), "seed": ctx.seed, "device": ctx.device}, "fit_latent")
     ctx.state["fit"] = fc
-    config = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
+    config: dict[str, Any] = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
               "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
     config["fit_latent"]["epochs"] = fc.epochs
     return Prepared(config, [a for a in ctx.found.values() if a is not None])

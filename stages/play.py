@@ -24,9 +24,7 @@ from stages._common import ProgressFn, no_progress
 from stages._inputs import CHECKPOINT_FILE
 
 
-def _task_index(task: str | int | None, n_tasks: int) -> int | None:
-    if task is None:
-        return None
+def _task_index(task: str | int, n_tasks: int) -> int:
     if isinstance(task, str) and task.lower() in TASKS:
         t = task_index(task.lower())
     else:

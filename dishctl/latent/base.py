@@ -9,6 +9,7 @@ planar motion, so this is all the interface asks for.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -27,6 +28,7 @@ class InternalModel(nn.Module):
         dt: model time step in seconds (0.1 in the paper).
     """
 
+    meta: Any  # dishctl.latent.io.ModelMeta: the feature set and root-motion indices of the data
     kind: str = "abstract"
     control: str = "h"
     n_u: int = 1
@@ -58,6 +60,10 @@ class InternalModel(nn.Module):
 
     def decode(self, state: torch.Tensor) -> torch.Tensor:
         """(N, n_state) -> (N, n_x) raw (de-normalised) feature means."""
+        raise NotImplementedError
+
+    def config_dict(self) -> dict[str, Any]:
+        """The model's config as plain JSON-able values (saved with its weights)."""
         raise NotImplementedError
 
     def save(self, path: str | Path) -> None:

@@ -21,7 +21,7 @@ import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -165,7 +165,7 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
     with writer:
         if cfg.workers == 1:
             _worker_init(env_dict, policy)
-            results = (_worker_job(j) for j in jobs)
+            results: Iterator[tuple[int, EpisodeData]] = (_worker_job(j) for j in jobs)
             pool = None
         else:
             pool = mp.get_context("spawn").Pool(cfg.workers, initializer=_worker_init, initargs=(env_dict, policy))

@@ -72,6 +72,27 @@ def _make_opt(params_groups: list[dict], cfg: OptimizerConfig) -> torch.optim.Op
     return torch.optim.SGD(params_groups, lr=cfg.lr, momentum=cfg.momentum)
 
 
+
+@dataclass
+class _Advantages:
+    v: np.ndarray  # (N, T) values of the sampled states
+    G: np.ndarray  # (N, T) TD(lambda) targets
+    G_clip: np.ndarray  # (N*T,) targets the critic regresses on
+    adv_n: np.ndarray  # (N*T,) normalised, clipped advantages
+    mean: float  # advantage mean / std over the exploratory steps
+    std: float
+
+
+@dataclass
+class _BatchTensors:
+    s_n: torch.Tensor  # (N*T, n_s) normalised states
+    h: torch.Tensor  # (N*T, n_h)
+    task: torch.Tensor  # (N*T,) long
+    a_n: torch.Tensor  # (N*T, n_a) normalised actions
+    old_logp: torch.Tensor  # (N*T,)
+    tar_norm: torch.Tensor  # (N*T,) normalised value targets
+    exp_idx: torch.Tensor  # (n_exp,) indices of exploratory steps (cpu)
+
 class PPOLearner:
     """Actor, per-task critics, normalisers and optimisers; `update(batch, train_actor)`."""
 
@@ -159,95 +180,126 @@ class PPOLearner:
         units, needed for the new log-probabilities); returns losses and diagnostics."""
         cfg = self.cfg
         N, T = b.r.shape
-        v, G = self.targets(b)
-        adv = (G - v).reshape(-1)
-        G_clip = np.clip(G, self.val_min, self.val_max).reshape(-1) if cfg.value_norm == "reward_bounds" else G.reshape(-1)
-        if cfg.value_norm == "running":
-            self.val_norm.update(G_clip[:, None])
-
-        s = self._t(b.s.reshape(N * T, -1))
-        s_n = self.s_norm.normalize(s)  # normalised with the statistics the workers used
-        h = self._t(b.h.reshape(N * T, -1))
-        task = self._t(b.task.reshape(-1), torch.long)
-        a_n = self._t(b.a_norm.reshape(N * T, -1))
-        old_logp = self._t(b.logp.reshape(-1))
-        tar_norm = self.val_norm.normalize(self._t(G_clip, torch.float64).unsqueeze(-1)).squeeze(-1).float()
-
-        valid = torch.arange(N * T)
-        exp_idx = torch.nonzero(self._t(b.exp.reshape(-1), torch.bool)).squeeze(-1).cpu()
-        n_exp = int(exp_idx.numel())
-        adv_exp = adv[exp_idx.numpy()] if n_exp else np.zeros(0)
-        adv_mean = float(adv_exp.mean()) if n_exp else 0.0
-        adv_std = float(adv_exp.std()) if n_exp else 1.0
-        adv_n = np.clip((adv - adv_mean) / (adv_std + 1e-5), -cfg.norm_adv_clip, cfg.norm_adv_clip)
-        adv_t = self._t(adv_n)
-
+        adv = self._advantages(b)
+        x = self._batch_tensors(b, adv.G_clip)
+        adv_t = self._t(adv.adv_n)
+        n_exp = int(x.exp_idx.numel())
+        do_actor = train_actor and n_exp > 0
         mu_old = None
-        if cfg.desired_kl is not None and train_actor and n_exp > 0:
+        if cfg.desired_kl is not None and do_actor:
             with torch.no_grad():
-                mu_old = self.actor(s_n, h)  # the policy the batch was sampled with
-
-        a_lo = self.a_norm.normalize(self._t(self.facts.a_min, torch.float64)).float()
-        a_hi = self.a_norm.normalize(self._t(self.facts.a_max, torch.float64)).float()
-        a_lo = torch.where(torch.isfinite(a_lo), a_lo, torch.full_like(a_lo, -1e30))
-        a_hi = torch.where(torch.isfinite(a_hi), a_hi, torch.full_like(a_hi, 1e30))
+                mu_old = self.actor(x.s_n, x.h)  # the policy the batch was sampled with
+        a_lo, a_hi = self._action_bounds()
 
         mb = cfg.minibatch_size
         n_mb = int(math.ceil(N * T / mb))
         stats = {"critic_loss": 0.0, "actor_loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "bound_loss": 0.0}
         n_actor_steps = 0
-        do_actor = train_actor and n_exp > 0
+        valid = torch.arange(N * T)
         for _ in range(cfg.epochs):
             perm_v = valid[torch.randperm(N * T, generator=self.gen)]
-            perm_e = exp_idx[torch.randperm(n_exp, generator=self.gen)] if n_exp else exp_idx
+            perm_e = x.exp_idx[torch.randperm(n_exp, generator=self.gen)] if n_exp else x.exp_idx
             for j in range(n_mb):
                 ci = perm_v[(torch.arange(j * mb, (j + 1) * mb) % (N * T))].to(self.device)
-                v_pred = self.critics(s_n[ci], task[ci])
-                c_loss = 0.5 * ((tar_norm[ci] - v_pred) ** 2).mean()
-                c_loss = c_loss + self._weight_decay(self.critics.weight_params(), cfg.critic_opt.weight_decay)
-                self.critic_opt.zero_grad(set_to_none=True)
-                c_loss.backward()
-                self.critic_opt.step()
-                stats["critic_loss"] += float(c_loss.detach())
-
+                stats["critic_loss"] += self._critic_step(x.s_n[ci], x.task[ci], x.tar_norm[ci])
                 if not do_actor:
                     continue
                 ai = perm_e[(torch.arange(j * mb, (j + 1) * mb) % n_exp)].to(self.device)
-                mu = self.actor(s_n[ai], h[ai])
-                logp = gaussian_logp(a_n[ai] - mu, noise)
-                ratio = torch.exp(logp - old_logp[ai])
-                A = adv_t[ai]
-                pg = -torch.minimum(A * ratio, A * ratio.clamp(1 - cfg.ratio_clip, 1 + cfg.ratio_clip)).mean()
-                viol = torch.clamp(mu - a_lo, max=0) ** 2 + torch.clamp(mu - a_hi, min=0) ** 2
-                bound = 0.5 * viol.sum(-1).mean()
-                a_loss = pg + cfg.action_bound_weight * bound
-                a_loss = a_loss + self._weight_decay(self.actor.weight_params(), cfg.actor_opt.weight_decay)
-                if mu_old is not None:
-                    with torch.no_grad():
-                        kl = float(((mu.detach() - mu_old[ai]) ** 2).sum(-1).mean()) / (2 * noise**2)
-                    self._adapt_actor_lr(kl)
-                self.actor_opt.zero_grad(set_to_none=True)
-                a_loss.backward()
-                self.actor_opt.step()
-                with torch.no_grad():
-                    log_r = logp - old_logp[ai]
-                    stats["approx_kl"] += float(((ratio - 1) - log_r).mean())
-                    stats["clip_frac"] += float(((ratio - 1).abs() > cfg.ratio_clip).float().mean())
-                stats["actor_loss"] += float(pg.detach())
-                stats["bound_loss"] += float(bound.detach())
+                terms = self._actor_step(x.s_n[ai], x.h[ai], x.a_n[ai], x.old_logp[ai], adv_t[ai], noise, a_lo, a_hi,
+                                         None if mu_old is None else mu_old[ai])
+                for k, v in terms.items():
+                    stats[k] += v
                 n_actor_steps += 1
-        n_c = cfg.epochs * n_mb
-        stats["critic_loss"] /= n_c
+        stats["critic_loss"] /= cfg.epochs * n_mb
         for k in ("actor_loss", "clip_frac", "approx_kl", "bound_loss"):
             stats[k] = stats[k] / n_actor_steps if n_actor_steps else float("nan")
         stats["actor_lr"] = self.actor_lr
-        stats.update(adv_mean=adv_mean, adv_std=adv_std, n_exp=float(n_exp), actor_trained=float(n_actor_steps > 0),
-                     value_mean=float(v.mean()), target_mean=float(G.mean()))
+        stats.update(adv_mean=adv.mean, adv_std=adv.std, n_exp=float(n_exp), actor_trained=float(n_actor_steps > 0),
+                     value_mean=float(adv.v.mean()), target_mean=float(adv.G.mean()))
         # DeepMimic updates the state normaliser after the step, from the batch's states, until
         # `normalizer_samples` states were seen (later changes would shift the networks' inputs)
         if float(self.s_norm.count) < cfg.normalizer_samples:
             self.s_norm.update(b.s.reshape(N * T, -1))
         return stats
+
+    def _advantages(self, b: Batch) -> "_Advantages":
+        """TD(lambda) targets G and advantages A = G - v (N*T,), normalised over the exploratory
+        steps and clipped to +-norm_adv_clip; the value targets clipped to the reward bounds."""
+        cfg = self.cfg
+        v, G = self.targets(b)
+        adv = (G - v).reshape(-1)
+        G_clip = np.clip(G, self.val_min, self.val_max).reshape(-1) if cfg.value_norm == "reward_bounds" else G.reshape(-1)
+        if cfg.value_norm == "running":
+            self.val_norm.update(G_clip[:, None])
+        exp = b.exp.reshape(-1).astype(bool)
+        adv_exp = adv[np.nonzero(exp)[0]] if exp.any() else np.zeros(0)
+        mean = float(adv_exp.mean()) if adv_exp.size else 0.0
+        std = float(adv_exp.std()) if adv_exp.size else 1.0
+        adv_n = np.clip((adv - mean) / (std + 1e-5), -cfg.norm_adv_clip, cfg.norm_adv_clip)
+        return _Advantages(v, G, G_clip, adv_n, mean, std)
+
+    def _batch_tensors(self, b: Batch, G_clip: np.ndarray) -> "_BatchTensors":
+        """The batch as flat (N*T, ...) tensors on the learner's device, states normalised with the
+        statistics the workers used, value targets normalised."""
+        N, T = b.r.shape
+        s_n = self.s_norm.normalize(self._t(b.s.reshape(N * T, -1)))
+        tar_norm = self.val_norm.normalize(self._t(G_clip, torch.float64).unsqueeze(-1)).squeeze(-1).float()
+        exp_idx = torch.nonzero(self._t(b.exp.reshape(-1), torch.bool)).squeeze(-1).cpu()
+        return _BatchTensors(s_n, self._t(b.h.reshape(N * T, -1)), self._t(b.task.reshape(-1), torch.long),
+                             self._t(b.a_norm.reshape(N * T, -1)), self._t(b.logp.reshape(-1)), tar_norm, exp_idx)
+
+    def _action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action limits in normalised units (+-1e30 where unbounded)."""
+        a_lo = self.a_norm.normalize(self._t(self.facts.a_min, torch.float64)).float()
+        a_hi = self.a_norm.normalize(self._t(self.facts.a_max, torch.float64)).float()
+        a_lo = torch.where(torch.isfinite(a_lo), a_lo, torch.full_like(a_lo, -1e30))
+        a_hi = torch.where(torch.isfinite(a_hi), a_hi, torch.full_like(a_hi, 1e30))
+        return a_lo, a_hi
+
+    def _critic_step(self, s_n: torch.Tensor, task: torch.Tensor, target: torch.Tensor) -> float:
+        """One SGD step of the task's value net on 0.5 (target - v)^2 (+ weight decay); the loss."""
+        v_pred = self.critics(s_n, task)
+        c_loss = 0.5 * ((target - v_pred) ** 2).mean()
+        c_loss = c_loss + self._weight_decay(self.critics.weight_params(), self.cfg.critic_opt.weight_decay)
+        self.critic_opt.zero_grad(set_to_none=True)
+        c_loss.backward()
+        self.critic_opt.step()
+        return float(c_loss.detach())
+
+    def actor_loss(self, mu: torch.Tensor, a_n: torch.Tensor, old_logp: torch.Tensor, A: torch.Tensor, noise: float,
+                   a_lo: torch.Tensor, a_hi: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The clipped PPO surrogate and its named terms for actions a_n (B, n_a) sampled around mu:
+        pg (minus the clipped surrogate), bound (the action-bound penalty), loss (pg + weighted bound
+        + weight decay), ratio and logp (B,) of the new policy."""
+        cfg = self.cfg
+        logp = gaussian_logp(a_n - mu, noise)
+        ratio = torch.exp(logp - old_logp)
+        pg = -torch.minimum(A * ratio, A * ratio.clamp(1 - cfg.ratio_clip, 1 + cfg.ratio_clip)).mean()
+        viol = torch.clamp(mu - a_lo, max=0) ** 2 + torch.clamp(mu - a_hi, min=0) ** 2
+        bound = 0.5 * viol.sum(-1).mean()
+        loss = pg + cfg.action_bound_weight * bound
+        loss = loss + self._weight_decay(self.actor.weight_params(), cfg.actor_opt.weight_decay)
+        return {"pg": pg, "bound": bound, "loss": loss, "ratio": ratio, "logp": logp}
+
+    def _actor_step(self, s_n: torch.Tensor, h: torch.Tensor, a_n: torch.Tensor, old_logp: torch.Tensor,
+                    A: torch.Tensor, noise: float, a_lo: torch.Tensor, a_hi: torch.Tensor,
+                    mu_old: torch.Tensor | None) -> dict[str, float]:
+        """One actor step on a minibatch of exploratory steps (with the KL-adaptive step size when
+        `desired_kl` is set); its diagnostics."""
+        mu = self.actor(s_n, h)
+        t = self.actor_loss(mu, a_n, old_logp, A, noise, a_lo, a_hi)
+        if mu_old is not None:
+            with torch.no_grad():
+                kl = float(((mu.detach() - mu_old) ** 2).sum(-1).mean()) / (2 * noise**2)
+            self._adapt_actor_lr(kl)
+        self.actor_opt.zero_grad(set_to_none=True)
+        t["loss"].backward()
+        self.actor_opt.step()
+        with torch.no_grad():
+            ratio, log_r = t["ratio"], t["logp"] - old_logp
+            return {"approx_kl": float(((ratio - 1) - log_r).mean()),
+                    "clip_frac": float(((ratio - 1).abs() > self.cfg.ratio_clip).float().mean()),
+                    "actor_loss": float(t["pg"].detach()), "bound_loss": float(t["bound"].detach())}
 
     @property
     def actor_lr(self) -> float:

@@ -208,6 +208,106 @@ def read_log(path: str | Path) -> list[dict[str, float]]:
         return [{k: float(v) if v not in ("", None) else math.nan for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+@dataclass
+class _Run:
+    """Where a training run stands (what a checkpoint saves besides the learner)."""
+
+    iteration: int = 0
+    samples: int = 0
+    wall_s: float = 0.0
+    restarts: int = 0
+    init_info: dict[str, Any] = field(default_factory=dict)
+
+
+def _check_resumable(config: ImitateConfig, latest: Path, state: dict[str, Any]) -> None:
+    """Compare as configs (fields added to ImitateConfig since the checkpoint take their defaults):
+    only how long to train and where the (already applied) warm start came from may differ."""
+    free = {"total_samples", "init", "max_wall_s"}
+    try:
+        old = ImitateConfig.model_validate(json.loads(state["config"])).model_dump(exclude=free)
+    except ValueError as exc:
+        raise ConfigError(f"resume {latest}: the checkpoint's config no longer validates ({exc})") from None
+    new = config.model_dump(exclude=free)
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if diff:
+        raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "
+                          "(only total_samples may change when resuming)")
+
+
+def _start(learner: PPOLearner, state: dict[str, Any] | None, init: str | Path | None, n_h: int,
+           log_path: Path) -> tuple[_Run, list[dict[str, str]]]:
+    """The run's starting point and its log rows so far: the checkpoint's, or a (warm) start."""
+    if state is None:
+        return _Run(init_info=apply_init(learner, init, n_h) if init is not None else {}), []
+    learner.load_state_dict(state["learner"])
+    run = _Run(int(state["iteration"]), int(state["samples"]), float(state["wall_s"]), int(state.get("restarts", 0)),
+               json.loads(state.get("init", "{}")))  # keep saying where the run was warm-started from
+    return run, _read_log(log_path, run.iteration)
+
+
+def _rewrite_log(log_path: Path, cols: list[str], rows: list[dict[str, str]]) -> None:
+    """The log as far as the checkpoint: drops rows past it."""
+    with open(log_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in cols})
+
+
+def _sampler_of(config: ImitateConfig, spec: EnvSpec, command_planner: Any) -> Any:
+    sc = config.sampler
+    n_workers = sc.resolved_workers() if sc.backend != "inline" else (sc.n_workers or 1)
+    return make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
+                        config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
+                        max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s,
+                        commander=command_planner)
+
+
+def _save(out: Path, config: ImitateConfig, spec: EnvSpec, facts: EnvFacts, n_h: int, run: _Run,
+          learner: PPOLearner, sampler_restarts: int) -> Path:
+    """latest.pt and ckpt_<iteration>.pt (keeping the newest `keep_checkpoints`)."""
+    payload = {
+        "iteration": run.iteration, "samples": run.samples, "wall_s": run.wall_s,
+        "restarts": run.restarts + sampler_restarts,
+        "config": _config_json(config), "env": {"kind": spec.kind, "config": json.dumps(spec.config, default=str)},
+        "facts": ckpt.facts_to_dict(facts), "n_h": n_h, "n_tasks": len(config.command_weights),
+        "command_weights": list(config.command_weights), "init": json.dumps(run.init_info),
+        "learner": learner.state_dict(),
+    }
+    latest = out / ckpt.LATEST
+    ckpt.save_checkpoint(latest, payload)
+    ckpt.save_checkpoint(out / f"ckpt_{run.iteration:06d}.pt", payload)
+    for old in sorted(out.glob("ckpt_*.pt"))[: -config.keep_checkpoints]:
+        old.unlink(missing_ok=True)
+    return latest
+
+
+def _iteration(learner: PPOLearner, sampler: Any, steps: int, config: ImitateConfig, run: _Run,
+               facts: EnvFacts) -> dict[str, Any]:
+    """One PPO iteration: sample with the current exploration, update, advance `run`; its log row."""
+    n_tasks = len(config.command_weights)
+    t0 = time.perf_counter()
+    noise, rate = learner.exploration(run.samples)
+    segs = sampler.sample(learner.policy_params(noise, rate), steps)
+    t1 = time.perf_counter()
+    batch = build_batch(segs)
+    stats = learner.update(batch, noise=noise, train_actor=run.iteration >= config.ppo.critic_warmup_iters)
+    t2 = time.perf_counter()
+    run.samples += batch.n
+    run.iteration += 1
+    dt_iter = t2 - t0
+    run.wall_s += dt_iter
+    return {"iteration": run.iteration, "samples": run.samples, "wall_s": run.wall_s,
+            "samples_per_s": batch.n / dt_iter, "iter_s": dt_iter, "sample_s": t1 - t0, "update_s": t2 - t1,
+            "env_step_s": float(np.mean([s.env_time_s for s in segs])),
+            "plan_s": float(np.mean([s.plan_time_s for s in segs])), "restarts": run.restarts + sampler.restarts,
+            **_episode_stats(segs, n_tasks, facts.dt, batch.task, batch.r),
+            **{k: stats[k] for k in ("actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std",
+                                     "value_mean", "target_mean")},
+            "exp_noise": noise, "exp_rate": rate, "exp_frac": float(batch.exp.mean()),
+            "actor_trained": stats["actor_trained"], "actor_lr": stats["actor_lr"]}
+
+
 def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = None, resume: bool = False,
           progress: Callable[..., None] | None = None, env_config: Any = None,
           stop_after_iterations: int | None = None, command_planner: Any = None) -> TrainResult:
@@ -227,130 +327,54 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     torch.set_num_threads(config.ppo.learner_threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    log_path = out / LOG_NAME
-    latest = out / ckpt.LATEST
+    log_path, latest = out / LOG_NAME, out / ckpt.LATEST
     spec = env_spec_of(config, env_config)
-    n_tasks = len(config.command_weights)
-    n_h = 1
+    n_tasks, n_h = len(config.command_weights), 1
     cols = log_columns(n_tasks)
 
-    state = None
-    if resume and latest.is_file():
-        state = ckpt.load_checkpoint(latest)
-        # compare as configs (fields added to ImitateConfig since the checkpoint take their defaults);
-        # only how long to train and where the (already applied) warm start came from may differ
-        free = {"total_samples", "init", "max_wall_s"}
-        try:
-            old = ImitateConfig.model_validate(json.loads(state["config"])).model_dump(exclude=free)
-        except ValueError as exc:
-            raise ConfigError(f"resume {latest}: the checkpoint's config no longer validates ({exc})") from None
-        new = config.model_dump(exclude=free)
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-        if diff:
-            raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "
-                              "(only total_samples may change when resuming)")
-        facts: EnvFacts = ckpt.facts_from_dict(state["facts"])
-    else:
-        facts = env_facts(spec)
-
-    learner = PPOLearner(facts, n_h, n_tasks, config.network, config.ppo, config.seed)
-    init_info: dict[str, Any] = {}
+    state = ckpt.load_checkpoint(latest) if resume and latest.is_file() else None
     if state is not None:
-        learner.load_state_dict(state["learner"])
-        iteration, samples, wall_s = int(state["iteration"]), int(state["samples"]), float(state["wall_s"])
-        restarts = int(state.get("restarts", 0))
-        init_info = json.loads(state.get("init", "{}"))  # keep saying where the run was warm-started from
-        rows = _read_log(log_path, iteration)
-    else:
-        if init is not None:
-            init_info = apply_init(learner, init, n_h)
-        iteration, samples, wall_s, restarts = 0, 0, 0.0, 0
-        rows = []
-    with open(log_path, "w", newline="") as f:  # rewrite: drops rows past the checkpoint
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in cols})
+        _check_resumable(config, latest, state)
+    facts: EnvFacts = ckpt.facts_from_dict(state["facts"]) if state is not None else env_facts(spec)
+    learner = PPOLearner(facts, n_h, n_tasks, config.network, config.ppo, config.seed)
+    run, rows = _start(learner, state, init, n_h, log_path)
+    _rewrite_log(log_path, cols, rows)
 
-    sc = config.sampler
-    n_workers = sc.resolved_workers() if sc.backend != "inline" else (sc.n_workers or 1)
-    sampler = make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
-                           config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
-                           max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s,
-                           commander=command_planner)
+    sampler = _sampler_of(config, spec, command_planner)
     steps = int(math.ceil(config.ppo.batch_size / sampler.n_envs_total))
-
-    def save() -> Path:
-        payload = {
-            "iteration": iteration, "samples": samples, "wall_s": wall_s, "restarts": restarts + sampler.restarts,
-            "config": _config_json(config), "env": {"kind": spec.kind, "config": json.dumps(spec.config, default=str)},
-            "facts": ckpt.facts_to_dict(facts), "n_h": n_h, "n_tasks": n_tasks,
-            "command_weights": list(config.command_weights), "init": json.dumps(init_info),
-            "learner": learner.state_dict(),
-        }
-        ckpt.save_checkpoint(latest, payload)
-        numbered = out / f"ckpt_{iteration:06d}.pt"
-        ckpt.save_checkpoint(numbered, payload)
-        for old in sorted(out.glob("ckpt_*.pt"))[: -config.keep_checkpoints]:
-            old.unlink(missing_ok=True)
-        return latest
-
     evaluator = _Evaluator(spec, config) if config.eval_every and spec.kind == "humanoid" else None
     call_t0 = time.monotonic()
     ran = 0
     last_row: dict[str, Any] = {}
     try:
-        sampler.reseed(iteration)  # checkpoint boundary (or start): episodes and worker RNGs restart
+        sampler.reseed(run.iteration)  # checkpoint boundary (or start): episodes and worker RNGs restart
         with open(log_path, "a", newline="") as logf:
             writer = csv.DictWriter(logf, fieldnames=cols)
-            while samples < config.total_samples:
-                t0 = time.perf_counter()
-                noise, rate = learner.exploration(samples)
-                params = learner.policy_params(noise, rate)
-                segs = sampler.sample(params, steps)
-                t1 = time.perf_counter()
-                batch = build_batch(segs)
-                train_actor = iteration >= config.ppo.critic_warmup_iters
-                stats = learner.update(batch, noise=noise, train_actor=train_actor)
-                t2 = time.perf_counter()
-                samples += batch.n
-                iteration += 1
+            while run.samples < config.total_samples:
+                row = _iteration(learner, sampler, steps, config, run, facts)
                 ran += 1
-                dt_iter = t2 - t0
-                wall_s += dt_iter
-                restarts_now = restarts + sampler.restarts
-                row = {"iteration": iteration, "samples": samples, "wall_s": wall_s,
-                       "samples_per_s": batch.n / dt_iter, "iter_s": dt_iter, "sample_s": t1 - t0, "update_s": t2 - t1,
-                       "env_step_s": float(np.mean([s.env_time_s for s in segs])),
-                       "plan_s": float(np.mean([s.plan_time_s for s in segs])), "restarts": restarts_now,
-                       **_episode_stats(segs, n_tasks, facts.dt, batch.task, batch.r),
-                       "actor_loss": stats["actor_loss"], "critic_loss": stats["critic_loss"],
-                       "approx_kl": stats["approx_kl"], "clip_frac": stats["clip_frac"],
-                       "bound_loss": stats["bound_loss"], "adv_std": stats["adv_std"],
-                       "value_mean": stats["value_mean"], "target_mean": stats["target_mean"],
-                       "exp_noise": noise, "exp_rate": rate, "exp_frac": float(batch.exp.mean()),
-                       "actor_trained": stats["actor_trained"], "actor_lr": stats["actor_lr"]}
-                if evaluator is not None and iteration % config.eval_every == 0:
+                if evaluator is not None and run.iteration % config.eval_every == 0:
                     row.update(evaluator(learner))
                 writer.writerow(row)
                 logf.flush()
                 last_row = row
-                boundary = iteration % config.checkpoint_every == 0
-                finished = samples >= config.total_samples
+                boundary = run.iteration % config.checkpoint_every == 0
+                finished = run.samples >= config.total_samples
                 stop = stop_after_iterations is not None and ran >= stop_after_iterations
                 stop = stop or (config.max_wall_s is not None and time.monotonic() - call_t0 >= config.max_wall_s)
                 if boundary or finished or stop:
-                    save()
+                    _save(out, config, spec, facts, n_h, run, learner, sampler.restarts)
                 if progress is not None:
-                    progress(samples, config.total_samples, "imitate", iteration=iteration,
+                    progress(run.samples, config.total_samples, "imitate", iteration=run.iteration,
                              samples_per_s=row["samples_per_s"], reward_per_step=row["reward_per_step"],
                              **{f"return_t{t}": row[f"return_t{t}"] for t in range(n_tasks)})
                 if finished or stop:
                     break
                 if boundary:
-                    sampler.reseed(iteration)
+                    sampler.reseed(run.iteration)
     finally:
         sampler.close()
         if evaluator is not None:
             evaluator.close()
-    return TrainResult(out, iteration, samples, wall_s, latest, log_path, last_row, restarts + sampler.restarts)
+    return TrainResult(out, run.iteration, run.samples, run.wall_s, latest, log_path, last_row,
+                       run.restarts + sampler.restarts)

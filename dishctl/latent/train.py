@@ -236,36 +236,17 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     n_shards = cfg.num_threads if device == "cpu" else 1
     torch.set_num_threads(1 if n_shards > 1 else cfg.num_threads)
     gen = torch.Generator().manual_seed(cfg.seed)
-    if model is not None and (model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x):
-        raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
-                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
-    if model is not None and model.kind != cfg.model:
-        raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
-    if model is None:
-        model = make_model(cfg, train.meta)
-        model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
-    model.to(device)
+    model = _initial_model(train, cfg, model).to(device)
     if cfg.max_windows is not None and len(train) > cfg.max_windows:
         train = train.subset(np.sort(np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_windows]))
     tr = WindowTensors(train, model, device)
     ho_idx = np.random.default_rng(cfg.seed + 1).permutation(len(held))[: cfg.eval_windows]
     ho = WindowTensors(held.subset(np.sort(ho_idx)), model, device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    curve: list[dict[str, float]] = []
-    prog = _Progress(lr=cfg.lr)
-    best_state: dict[str, Tensor] | None = None
     ckpt = Path(checkpoint) if checkpoint is not None else None
-    if ckpt is not None and ckpt.is_file():
-        st = torch.load(ckpt, map_location="cpu", weights_only=True)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        curve = json.loads(st["curve"])
-        gen.set_state(st["gen"])
-        prog = _Progress(**json.loads(st["progress"])) if "progress" in st else \
-            _Progress(epoch=int(st["epoch"]), elapsed=float(st["elapsed"]), lr=cfg.lr)
-        best_state = st.get("best_state") or None
+    curve, prog, best_state = _resume(ckpt, model, opt, gen, cfg)
 
-    n, B = len(tr), min(cfg.batch_size, len(tr))
+    B = min(cfg.batch_size, len(tr))
     stopped = "epochs"
     t_start = time.perf_counter() - prog.elapsed
     sharded = ShardedStep(n_shards, flush_denormal=True)
@@ -274,44 +255,13 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
         if cfg.lr_schedule == "cosine":
             prog.lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
         _set_lr(opt, prog.lr)
-        t0 = time.perf_counter()
-        perm = torch.randperm(n, generator=gen)
-        sums: dict[str, float] = {}
-        steps = skipped = 0
-        for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
-            batch = tr.batch(perm[i:i + B].to(device))
-            opt.zero_grad(set_to_none=True)
-            loss, stats = sharded(model, batch, gen)
-            if not math.isfinite(loss):
-                skipped += 1
-                continue
-            if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            steps += 1
-            for k, v in stats.items():
-                sums[k] = sums.get(k, 0.0) + v
-        if steps == 0:
-            raise DataError(f"epoch {epoch + 1}: every batch gave a non-finite loss; the model diverged")
-        dt_epoch = time.perf_counter() - t0
-        row: dict[str, float] = {"epoch": epoch + 1, **{f"train_{k}": v / steps for k, v in sums.items()},
-                                 "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch,
-                                 "skipped_batches": skipped, "lr": prog.lr}
+        row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device)
+        row["lr"] = prog.lr
         last = epoch + 1 == cfg.epochs
         over_time = cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds
         converged = False
         if (epoch + 1) % cfg.eval_every == 0 or last or over_time or epoch == start_epoch:
-            row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
-            obj = held_objective(cfg.model, row)
-            if math.isfinite(obj) and obj < prog.best - cfg.early_stop_min_delta * abs(prog.best if math.isfinite(prog.best) else obj):
-                prog.best, prog.best_epoch, prog.bad_evals, prog.bad_lr = obj, epoch + 1, 0, 0
-                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-            else:
-                prog.bad_evals += 1
-                prog.bad_lr += 1
-                if cfg.lr_schedule == "plateau" and prog.bad_lr > cfg.lr_patience and prog.lr > cfg.lr_min:
-                    prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
-            converged = cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
+            best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state)
         curve.append(row)
         prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
         if progress is not None:
@@ -335,6 +285,83 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
         "windows_per_s_median": float(np.median(wps)) if wps else 0.0,
     }
     return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+
+
+def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel | None) -> InternalModel:
+    """The warm-start model (checked against the data and the configured kind), or a fresh one
+    normalised to the training windows."""
+    if model is None:
+        model = make_model(cfg, train.meta)
+        model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
+        return model
+    if model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x:
+        raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
+                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
+    if model.kind != cfg.model:
+        raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
+    return model
+
+
+def _resume(ckpt: Path | None, model: InternalModel, opt: torch.optim.Optimizer, gen: torch.Generator,
+            cfg: FitLatentConfig) -> tuple[list[dict[str, float]], _Progress, dict[str, Tensor] | None]:
+    """(curve, progress, best weights) of a resumed fit, restoring model, optimiser and generator;
+    a fresh start when there is no checkpoint."""
+    if ckpt is None or not ckpt.is_file():
+        return [], _Progress(lr=cfg.lr), None
+    st = torch.load(ckpt, map_location="cpu", weights_only=True)
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["opt"])
+    gen.set_state(st["gen"])
+    prog = _Progress(**json.loads(st["progress"])) if "progress" in st else \
+        _Progress(epoch=int(st["epoch"]), elapsed=float(st["elapsed"]), lr=cfg.lr)
+    return json.loads(st["curve"]), prog, st.get("best_state") or None
+
+
+def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optimizer, sharded: ShardedStep,
+                 gen: torch.Generator, B: int, cfg: FitLatentConfig, epoch: int, device: str) -> dict[str, float]:
+    """One pass over the training windows in full batches of B (a non-finite batch is skipped);
+    the curve row with the mean training statistics and the throughput."""
+    t0 = time.perf_counter()
+    n = len(tr)
+    perm = torch.randperm(n, generator=gen)
+    sums: dict[str, float] = {}
+    steps = skipped = 0
+    for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
+        batch = tr.batch(perm[i:i + B].to(device))
+        opt.zero_grad(set_to_none=True)
+        loss, stats = sharded(model, batch, gen)
+        if not math.isfinite(loss):
+            skipped += 1
+            continue
+        if cfg.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        steps += 1
+        for k, v in stats.items():
+            sums[k] = sums.get(k, 0.0) + v
+    if steps == 0:
+        raise DataError(f"epoch {epoch + 1}: every batch gave a non-finite loss; the model diverged")
+    dt_epoch = time.perf_counter() - t0
+    return {"epoch": epoch + 1, **{f"train_{k}": v / steps for k, v in sums.items()},
+            "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch, "skipped_batches": skipped}
+
+
+def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentConfig, row: dict[str, float],
+                        prog: _Progress, epoch: int, best_state: dict[str, Tensor] | None,
+                        ) -> tuple[dict[str, Tensor] | None, bool]:
+    """Add the held-out metrics to `row`, keep the weights when the held-out objective improved,
+    step the plateau schedule otherwise; (best weights, converged by early stopping)."""
+    row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
+    obj = held_objective(cfg.model, row)
+    if math.isfinite(obj) and obj < prog.best - cfg.early_stop_min_delta * abs(prog.best if math.isfinite(prog.best) else obj):
+        prog.best, prog.best_epoch, prog.bad_evals, prog.bad_lr = obj, epoch + 1, 0, 0
+        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    else:
+        prog.bad_evals += 1
+        prog.bad_lr += 1
+        if cfg.lr_schedule == "plateau" and prog.bad_lr > cfg.lr_patience and prog.lr > cfg.lr_min:
+            prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
+    return best_state, cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
 
 
 # ----------------------------------------------------------------------------- rollouts & plots

@@ -118,84 +118,110 @@ class HierarchicalController:
     ) -> EpisodeResult:
         """Run one episode of `duration` seconds (or until the goal is reached / a fall /
         a collision, as configured). `reward.at(t)` anchors the reward at each replanning."""
+        ep = _Episode(self, plant, reference)
+        for i in range(int(round(duration / ep.cdt))):
+            t = i * ep.cdt
+            if t + 1e-9 >= ep.next_plan:
+                self._replan(ep, t, reward)
+            if self._step(ep, i, goal, goal_radius, on_step):
+                break
+        return ep.result()
+
+    def _replan(self, ep: "_Episode", t: float, reward: TaskReward) -> None:
+        """Plan from the last `history_steps` model steps of features (and the commands applied
+        over them), warm-started on the previous plan shifted by the time since it was made."""
         import time as _time
 
-        cdt, mdt = float(plant.control_dt), float(self.model.dt)
-        n_steps = int(round(duration / cdt))
-        steps_per_model = max(1, int(round(mdt / cdt)))
-        replan_period = 1.0 / self.ccfg.replan_hz
-        n_u = self.model.n_u
-        # The plan holds each sampled command as long as we will hold it (unless configured).
-        hold = self.pcfg.hold_steps or max(1, int(round(replan_period / mdt)))
+        nominal = None
+        if ep.current is not None and self.pcfg.warm_start:
+            nominal = shift_controls(ep.current.u, (t - ep.t_plan) / ep.mdt)
+        T = min(self.ccfg.history_steps, len(ep.feats))
+        x_hist = np.asarray(ep.feats[-T:], dtype=np.float32)  # (T, n_x)
+        h_hist = None
+        if self._pass_h:
+            # feat_u[j] was applied from feats[j] to feats[j+1]; the last row is unused
+            hu = ep.feat_u[len(ep.feats) - T :] + [ep.u_apply]
+            h_hist = np.asarray(hu, dtype=np.float32).reshape(T, ep.n_u)
+        t0 = _time.perf_counter()
+        ep.current = self.planner.plan(x_hist, ep.poses[-1], reward.at(t), nominal, ep.hold, h_hist)
+        ep.plan_s += _time.perf_counter() - t0
+        ep.t_plan = t
+        ep.next_plan += ep.replan_period
+        if self.ccfg.keep_plans:
+            c = ep.current
+            ep.plans.append(PlanRecord(t, ep.poses[-1].copy(), c.path, c.samples, c.u, c.expected_return, c.ess_min))
+
+    def _step(self, ep: "_Episode", i: int, goal: np.ndarray | None, goal_radius: float,
+              on_step: Callable[[float, Plant], None] | None) -> bool:
+        """One control step with the current plan's command; whether the episode ends here."""
+        current = ep.current
+        assert current is not None
         if self.ccfg.apply_sequence:
-            hold = self.pcfg.hold_steps or 1
+            j = min(int((i * ep.cdt - ep.t_plan + 1e-9) / ep.mdt), current.u.shape[0] - 1)
+            ep.u_apply = current.u[j]
+        else:
+            ep.u_apply = current.u[0]
+        plant, res, t_next = ep.plant, ep.res, (i + 1) * ep.cdt
+        info = plant.step(np.asarray(ep.u_apply, dtype=np.float32))
+        ep.commands.append(np.asarray(ep.u_apply, dtype=np.float32).copy())
+        ep.poses.append(plant.pose())
+        ep.ts.append(t_next)
+        if (i + 1) % ep.steps_per_model == 0:
+            ep.feats.append(plant.features())
+            ep.feat_u.append(np.asarray(ep.u_apply, dtype=np.float32).copy())
+        if on_step is not None:
+            on_step(t_next, plant)
+        ep.contacts.append(bool(info.get("collision")))
+        if ep.contacts[-1] and (len(ep.contacts) == 1 or not ep.contacts[-2]):
+            res.collisions += 1  # contact events, not steps in contact
+        if info.get("fell") and not res.fell:
+            res.fell, res.fall_time = True, t_next
+            if self.ccfg.stop_on_fall:
+                return True
+        if info.get("collision") and self.ccfg.stop_on_collision:
+            return True
+        if goal is not None and np.linalg.norm(ep.poses[-1][:2] - np.asarray(goal)) < goal_radius:
+            res.reached, res.time_to_goal = True, t_next
+            return True
+        return False
 
-        poses = [plant.pose()]
-        ts = [0.0]
-        commands: list[np.ndarray] = []
-        contacts: list[bool] = []
-        feats = [plant.features()]
-        feat_u: list[np.ndarray] = []
-        plans: list[PlanRecord] = []
-        res = EpisodeResult(np.zeros(0), np.zeros((0, 3)), np.zeros((0, n_u)), np.zeros((0, 0)), np.zeros((0, n_u)), plans, reference=reference)
 
-        current: Plan | None = None
-        t_plan = 0.0  # time of the last plan
-        next_plan = 0.0
-        u_apply = np.zeros(n_u, dtype=np.float32)
-        plan_s = 0.0
-        for i in range(n_steps):
-            t = i * cdt
-            if t + 1e-9 >= next_plan:
-                nominal = None
-                if current is not None and self.pcfg.warm_start:
-                    nominal = shift_controls(current.u, (t - t_plan) / mdt)
-                T = min(self.ccfg.history_steps, len(feats))
-                x_hist = np.asarray(feats[-T:], dtype=np.float32)  # (T, n_x)
-                h_hist = None
-                if self._pass_h:
-                    # feat_u[j] was applied from feats[j] to feats[j+1]; the last row is unused
-                    hu = feat_u[len(feats) - T :] + [u_apply]
-                    h_hist = np.asarray(hu, dtype=np.float32).reshape(T, n_u)
-                t0 = _time.perf_counter()
-                current = self.planner.plan(x_hist, poses[-1], reward.at(t), nominal, hold, h_hist)
-                plan_s += _time.perf_counter() - t0
-                t_plan = t
-                next_plan += replan_period
-                if self.ccfg.keep_plans:
-                    plans.append(PlanRecord(t, poses[-1].copy(), current.path, current.samples, current.u, current.expected_return, current.ess_min))
-            if self.ccfg.apply_sequence:
-                j = min(int((t - t_plan + 1e-9) / mdt), current.u.shape[0] - 1)
-                u_apply = current.u[j]
-            else:
-                u_apply = current.u[0]
-            info = plant.step(np.asarray(u_apply, dtype=np.float32))
-            commands.append(np.asarray(u_apply, dtype=np.float32).copy())
-            poses.append(plant.pose())
-            ts.append((i + 1) * cdt)
-            if (i + 1) % steps_per_model == 0:
-                feats.append(plant.features())
-                feat_u.append(np.asarray(u_apply, dtype=np.float32).copy())
-            if on_step is not None:
-                on_step((i + 1) * cdt, plant)
-            contacts.append(bool(info.get("collision")))
-            if contacts[-1] and (len(contacts) == 1 or not contacts[-2]):
-                res.collisions += 1  # contact events, not steps in contact
-            if info.get("fell") and not res.fell:
-                res.fell, res.fall_time = True, (i + 1) * cdt
-                if self.ccfg.stop_on_fall:
-                    break
-            if info.get("collision") and self.ccfg.stop_on_collision:
-                break
-            if goal is not None and np.linalg.norm(poses[-1][:2] - np.asarray(goal)) < goal_radius:
-                res.reached, res.time_to_goal = True, (i + 1) * cdt
-                break
+class _Episode:
+    """What one `HierarchicalController.run` accumulates: poses, commands, features (every model
+    step) with the commands applied over them, contacts, plans, and the plan in force."""
 
-        res.t = np.asarray(ts)
-        res.poses = np.asarray(poses)
-        res.commands = np.asarray(commands, dtype=np.float32).reshape(-1, n_u)
-        res.features = np.asarray(feats, dtype=np.float32)
-        res.feature_u = np.asarray(feat_u, dtype=np.float32).reshape(-1, n_u)
-        res.contacts = np.asarray(contacts, dtype=bool)
-        res.plan_seconds = plan_s
+    def __init__(self, ctrl: HierarchicalController, plant: Plant, reference: np.ndarray | None):
+        self.plant = plant
+        self.cdt, self.mdt = float(plant.control_dt), float(ctrl.model.dt)
+        self.steps_per_model = max(1, int(round(self.mdt / self.cdt)))
+        self.replan_period = 1.0 / ctrl.ccfg.replan_hz
+        self.n_u = n_u = ctrl.model.n_u
+        # The plan holds each sampled command as long as we will hold it (unless configured).
+        self.hold = ctrl.pcfg.hold_steps or max(1, int(round(self.replan_period / self.mdt)))
+        if ctrl.ccfg.apply_sequence:
+            self.hold = ctrl.pcfg.hold_steps or 1
+        self.poses = [plant.pose()]
+        self.ts = [0.0]
+        self.commands: list[np.ndarray] = []
+        self.contacts: list[bool] = []
+        self.feats = [plant.features()]
+        self.feat_u: list[np.ndarray] = []
+        self.plans: list[PlanRecord] = []
+        self.res = EpisodeResult(np.zeros(0), np.zeros((0, 3)), np.zeros((0, n_u)), np.zeros((0, 0)),
+                                 np.zeros((0, n_u)), self.plans, reference=reference)
+        self.current: Plan | None = None
+        self.t_plan = 0.0  # time of the last plan
+        self.next_plan = 0.0
+        self.u_apply = np.zeros(n_u, dtype=np.float32)
+        self.plan_s = 0.0
+
+    def result(self) -> EpisodeResult:
+        res, n_u = self.res, self.n_u
+        res.t = np.asarray(self.ts)
+        res.poses = np.asarray(self.poses)
+        res.commands = np.asarray(self.commands, dtype=np.float32).reshape(-1, n_u)
+        res.features = np.asarray(self.feats, dtype=np.float32)
+        res.feature_u = np.asarray(self.feat_u, dtype=np.float32).reshape(-1, n_u)
+        res.contacts = np.asarray(self.contacts, dtype=bool)
+        res.plan_seconds = self.plan_s
         return res

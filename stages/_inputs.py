@@ -13,6 +13,7 @@ from dishctl.store import Artifact, ArtifactKey
 from stages._common import Need
 
 MODEL_FILE = "model.pt"
+ROLLOUTS_FILE = "rollouts.h5"
 CHECKPOINT_FILE = "latest.pt"
 
 

@@ -14,9 +14,7 @@ from dishctl.configio import override
 from dishctl.errors import DataError
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
-from stages._inputs import CHECKPOINT_FILE, policy_need
-
-ROLLOUTS_FILE = "rollouts.h5"
+from stages._inputs import CHECKPOINT_FILE, ROLLOUTS_FILE, policy_need
 
 
 def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:

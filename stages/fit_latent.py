@@ -27,8 +27,7 @@ from dishctl.configio import override
 from dishctl.registry import DISH, MODELS
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
-from stages._inputs import MODEL_FILE
-from stages.collect_rollouts import ROLLOUTS_FILE
+from stages._inputs import MODEL_FILE, ROLLOUTS_FILE
 
 
 def _model(opts: Opts) -> str:

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from dishctl.errors import ArtifactError, ConfigError
+from dishctl.registry import DEEPMIMIC_PREFIX
 from dishctl.rl.tfbundle import TensorBundle
 
 __all__ = [
@@ -45,7 +46,7 @@ __all__ = [
     "load_critic",
 ]
 
-POLICY_PREFIX = "deepmimic:"
+POLICY_PREFIX = DEEPMIMIC_PREFIX  # the policy source of dishctl.registry.POLICY_SOURCES
 N_S = 197  # DeepMimic humanoid state
 N_A = 36  # DeepMimic humanoid action (PD targets of the 12 joints' 36 parameters)
 HIDDEN = (1024, 512)

@@ -3,6 +3,7 @@ on the physics humanoid (DeepMimic walk policy, randomly initialised DISH model)
 tables, plots and metrics."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -106,7 +107,7 @@ def test_navigate_stage_end_to_end(tmp_path):
     store = ArtifactStore(tmp_path / "a")
     put_model(store, dish(), "dish")
     short = tmp_path / "short.yaml"
-    short.write_text((evaluate_stage.Path(__file__).parents[1] / "configs/maps/bugtrap.yaml").read_text()
+    short.write_text((Path(__file__).parents[1] / "configs/maps/bugtrap.yaml").read_text()
                      .replace("time_limit: 40.0", "time_limit: 1.0").replace("name: bugtrap", "name: short"))
     nv = NavigateConfig(planner=SMALL.model_copy(update={"temperature": 10.0}), controller=ControllerConfig(replan_hz=4.0))
     res = navigate_stage.run(config(tmp_path, navigate=nv), store, map_name=str(short), planner="greedy", policy=POLICY)

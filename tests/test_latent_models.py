@@ -219,3 +219,18 @@ def test_sharded_step_accumulates_the_whole_batch_gradient():
     assert loss2 == pytest.approx(loss1, rel=1e-5)
     for a, p in zip(g1, model.parameters()):
         torch.testing.assert_close(p.grad, a, rtol=1e-4, atol=1e-5)
+
+
+def test_noise_dt_one_is_the_papers_discrete_prior():
+    """apiae.noise_dt = 1: one step's noise has the command's scale, z' = z + dt (f + sigma (h + w))."""
+    model = DishModel(APIAEConfig(init_sigma=0.5, noise_dt=1.0), META, seed=0)
+    z, h = torch.zeros(4, 3), torch.ones(4, 1)
+    with torch.no_grad():
+        mean, noisy = model.step(z, h), model.step(z, h, torch.ones(4, 1))
+    torch.testing.assert_close(noisy - mean, torch.full((4, 3), 0.5 * 0.1))  # sigma dt eps, not sigma sqrt(dt) eps
+    # noise_dt = dt written out is the default, bit for bit; 1.0 is a different (finite) bound
+    xn, hh = torch.randn(3, 6, 7, generator=_gen(1)), torch.randn(3, 5, 1, generator=_gen(2))
+    a = DishModel(APIAEConfig(K=6, L=8, R=2), META, seed=4).elbo_normalised(xn, hh, _gen(3)).elbo
+    b = DishModel(APIAEConfig(K=6, L=8, R=2, noise_dt=0.1), META, seed=4).elbo_normalised(xn, hh, _gen(3)).elbo
+    c = DishModel(APIAEConfig(K=6, L=8, R=2, noise_dt=1.0), META, seed=4).elbo_normalised(xn, hh, _gen(3)).elbo
+    assert torch.equal(a, b) and torch.isfinite(c).all() and not torch.allclose(a, c)

@@ -18,6 +18,11 @@ weights. The loss is minus the ELBO of the last pass (paper Eq. elbo),
 estimated as a particle filter's log normaliser (sum over steps of log mean weight, the authors'
 'af' bound) with resampling whenever the effective sample size drops below `ess_threshold * L`.
 
+`apiae.noise_dt = 1` gives the noise increment unit variance per step instead (dw ~ N(0, I), the
+noise term sigma dw dt): the paper's discrete Eq. (prior) z' = f(z) + sigma(z)(h + w), in which h and
+w have the same scale and a control u costs |u|^2 / 2 per step (the default, dt, makes one step's
+noise sqrt(1/dt) times the command and u 1/dt times cheaper).
+
 The command h is NOT a parameter of the posterior: it shifts the control prior from N(0, I) to
 N(h, I) (paper footnote), so u is the posterior's deviation from the commanded input.
 
@@ -91,6 +96,8 @@ class DishModel(InternalModel):
         self.n_u = self.n_noise = cfg.n_h
         self.n_state = cfg.n_z
         self.dt = float(cfg.dt)
+        # variance of one step's noise increment dw (command units): dt (authors' code) or 1 (paper Eq.)
+        self.noise_dt = float(cfg.noise_dt) if cfg.noise_dt is not None else self.dt
         g = torch.Generator().manual_seed(int(seed))
         self.dyn = LocallyLinear(cfg.n_z, cfg.n_h, cfg.n_linear, cfg.init_A, cfg.init_sigma, g)
         self.gen = GaussianDecoder(cfg.n_z, meta.n_x, cfg.gen_hidden, cfg.log_std_min, g)
@@ -122,7 +129,8 @@ class DishModel(InternalModel):
         n_z, n_u = self.n_z, self.n_u
         log_L = math.log(L)
         eps0 = torch.randn(B, L, n_z, generator=generator, dtype=xn.dtype, device=xn.device)
-        dw = torch.randn(B, L, K - 1, n_u, generator=generator, dtype=xn.dtype, device=xn.device) * math.sqrt(dt)
+        nd = self.noise_dt
+        dw = torch.randn(B, L, K - 1, n_u, generator=generator, dtype=xn.dtype, device=xn.device) * math.sqrt(nd)
         z = mu0.unsqueeze(1) + var0.sqrt().unsqueeze(1) * eps0  # (B, L, n_z)
         z0 = z
         # log q0(z) - log p0(z); the 2 pi terms cancel.
@@ -133,9 +141,9 @@ class DishModel(InternalModel):
         bound = lse - log_L
         logw = logw - lse.unsqueeze(1)
         # Inputs and control costs of every step at once: v = h + u + dw/dt enters through sigma(z).
-        v = (h + uff).unsqueeze(1) + dw / dt  # (B, L, K-1, n_u)
+        v = (h + uff).unsqueeze(1) + dw / nd  # (B, L, K-1, n_u)
         u_dw = (uff.unsqueeze(1) * dw).sum(-1)  # (B, L, K-1)
-        u_sq = 0.5 * dt * (uff * uff).sum(-1)  # (B, K-1), same for every particle
+        u_sq = 0.5 * nd * (uff * uff).sum(-1)  # (B, K-1), same for every particle
         ancestors: list[Tensor | None] = []
         path = [z] if keep_path else []
         ess_sum = torch.zeros(B, dtype=xn.dtype, device=xn.device)
@@ -209,7 +217,7 @@ class DishModel(InternalModel):
                 break
             alpha = res.logw.exp().unsqueeze(-1)  # (B, L, 1)
             d_mu = cfg.update_rate * ((alpha * res.z0).sum(1) - mu0)
-            d_u = cfg.update_rate * (alpha.unsqueeze(-1) * res.dw).sum(1) / self.dt
+            d_u = cfg.update_rate * (alpha.unsqueeze(-1) * res.dw).sum(1) / self.noise_dt
             if envelope:
                 d_mu, d_u = d_mu.detach(), d_u.detach()
             mu0, uff = mu0 + d_mu, uff + d_u
@@ -293,7 +301,7 @@ class DishModel(InternalModel):
     def step(self, state: Tensor, u: Tensor, noise: Tensor | None = None) -> Tensor:
         """z' = z + (A z + b) dt + sigma (h dt + sqrt(dt) noise): state (N, n_z), u = h (N, n_h),
         noise (N, n_h) standard normal (the dw of the SDE divided by sqrt(dt)) or None."""
-        v = u if noise is None else u + noise / math.sqrt(self.dt)
+        v = u if noise is None else u + noise / math.sqrt(self.noise_dt)
         return self.dyn.euler(state, v, self.dt)  # fused z + dt f(z, v): ~3x the unfused planner step
 
     def root_motion(self, state: Tensor) -> Tensor:

@@ -22,6 +22,11 @@ class APIAEConfig(StrictModel):
     L: int = Field(32, ge=1, description="Sampled latent trajectories per window (paper: 32).")
     R: int = Field(4, ge=1, description="Path-integral passes; R-1 adaptations (paper: 4).")
     dt: float = Field(0.1, gt=0, description="Model time step in seconds (paper: 0.1).")
+    noise_dt: float | None = Field(
+        None, gt=0, description="Variance of the SDE's noise increment per step, in units of the command: "
+        "None = dt (the Euler form of the authors' code: dw ~ N(0, dt), so one step's noise is N(0, 1/dt) "
+        "against h); 1.0 = the paper's discrete Eq. (prior), z' = f(z) + sigma(z)(h + w), w ~ N(0, I), "
+        "where h and the noise have the same scale and a posterior control u costs |u|^2/2 per step.")
     n_linear: int = Field(16, ge=1, description="Linear models mixed by the softmax of the dynamics net.")
     gen_hidden: int = Field(128, gt=0, description="tanh units of the generative net z -> (mean, log-std).")
     rnn_hidden: int = Field(8, gt=0, description="tanh units of the backward inference RNN.")

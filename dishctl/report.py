@@ -150,7 +150,7 @@ class Report:
             for t, task in enumerate(TASKS):
                 ys = [float(r[f"eval_yaw_dps_t{t}"]) for r in last]
                 vs = [float(r[f"eval_speed_t{t}"]) for r in last if r.get(f"eval_speed_t{t}") not in (None, "")]
-                cells.append(f"{_mean_std(ys, 1)} ({_f(_mean(vs), 2)} m/s)" if ys else "–")
+                cells.append(f"{_mean_std(ys, 1, signed=True)} ({_f(_mean(vs), 2)} m/s)" if ys else "–")
             sps = [float(r["samples_per_s"]) for r in log[-20:] if r.get("samples_per_s")]
             rps = " / ".join(_f(m.get(f"reward_per_step_t{t}")) for t in range(3))
             secs = last[0].get("eval_seconds_t0") if last else None
@@ -329,12 +329,12 @@ def _mean(xs: list[float]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
-def _mean_std(xs: list[float], nd: int = 3) -> str:
+def _mean_std(xs: list[float], nd: int = 3, signed: bool = False) -> str:
     if not xs:
         return "–"
     mu = sum(xs) / len(xs)
     sd = math.sqrt(sum((x - mu) ** 2 for x in xs) / len(xs))
-    return f"{mu:+.{nd}f} ± {sd:.{nd}f}" if nd <= 1 else f"{mu:.{nd}f} ± {sd:.{nd}f}"
+    return f"{mu:+.{nd}f} ± {sd:.{nd}f}" if signed else f"{mu:.{nd}f} ± {sd:.{nd}f}"
 
 
 def _cell(r: dict, m: str) -> str:

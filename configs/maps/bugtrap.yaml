@@ -7,9 +7,10 @@
 # the reference walker's tightest turn within the planner's range (|h| <= u_bound = 1.5) is the
 # left turn at h = -1.5, radius 0.60 m at 0.76 m/s (72 deg/s); at the largest trained command
 # |h| = 1, 0.89 m (left) and 1.44 m (right). A U-turn with the 0.3 m body radius needs
-# 2 r + 0.6 = 1.81 m (2.38 m at |h| = 1). The corridor's clear width is 1.5 m (walls at y = +-0.8,
+# 2 r + 0.6 = 1.81 m (2.38 m at |h| = 1). The corridor's clear width is 1.7 m (walls at y = +-0.9,
 # 0.1 m thick): too narrow to turn round inside at any command the planner may give, wide enough to
-# walk out straight (0.9 m of free width for the body's centre). So the only way to the goal is
+# walk out straight (1.1 m of free width for the body's centre; at 1.5 m clear, the humanoid's gait
+# sway under 4 Hz replanning brushed the walls in most episodes). So the only way to the goal is
 # out through the opening, away from the goal, and around an arm; turning toward the goal inside
 # the trap (what a greedy, one-step planner does) ends in a wall. For the analytic unicycle of
 # benchmarks/planner_tasks.py (0.9 m/s, 0.8 rad/s: r = 1.1 m) it is a trap all the more.
@@ -23,6 +24,6 @@ body_radius: 0.3
 obstacles:
   # the U: upper arm, closed end (toward the goal), lower arm; open toward -X
   - type: wall
-    points: [[-2.5, 0.8], [1.0, 0.8], [1.0, -0.8], [-2.5, -0.8]]
+    points: [[-2.5, 0.9], [1.0, 0.9], [1.0, -0.9], [-2.5, -0.9]]
     thickness: 0.1
     height: 1.0

@@ -47,7 +47,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v",
 # Options shared by every stage command.
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default configs/humanoid.yaml).")
 RunOpt = typer.Option(None, "--run", help="Run name: artifacts go to <artifact_root>/<run>/iter-<l>/<stage>.")
-IterOpt = typer.Option(1, "--iter", min=1, help="DISH iteration l (1 = no internal model yet).")
+IterOpt = typer.Option(1, "--iter", help="DISH iteration l, 1 to 10 (1 = no internal model yet).")
 SeedOpt = typer.Option(None, "--seed", help="Override the config's seed.")
 SetOpt = typer.Option(None, "--set", help="Override any config field: --set ppo.batch_size=1024 (repeatable).")
 ForceOpt = typer.Option(False, "--force", help="Redo a finished artifact; needed to replace one of a frozen run (the old one is kept until `artifacts gc`).")
@@ -210,6 +210,10 @@ class RichProgress:
         if self.tasks:
             self.bar.__exit__(*a)
 
+    def note(self, text: str) -> None:
+        """One line above the bars (a stage saying where its live logs go)."""
+        (self.bar.console if self.tasks else err).print(text, highlight=False, soft_wrap=True)
+
     def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:
         desc = description or "working"
         text = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
@@ -261,6 +265,9 @@ def _flatten(d: dict[str, Any], prefix: str = "", limit: int = 60) -> dict[str, 
 
 def _run_stage(command: str, module: str, config, run, iteration, seed, sets, force, device, root, **opts):
     def go():
+        from dishctl.config import check_iteration
+
+        check_iteration(iteration)
         cfg = load_run_config(config, run, seed, sets, device, root)
         _preflight(cfg, opts.get("video"))
         store = _store(cfg)
@@ -344,7 +351,7 @@ def pipeline(
     config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt,
     seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
     device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    iterations: Optional[int] = typer.Option(None, "--iterations", "-L", min=1, help="L (default from config)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", "-L", help="L, 1 to 10 (default from config)."),
 ) -> None:
     """Run the L-iteration DISH loop (Algorithm 2) as the same stage calls, resuming finished stages."""
     def go():

@@ -28,10 +28,22 @@ from pydantic import Field
 
 from dishctl._base import StrictModel
 from dishctl.configio import load_config
+from dishctl.errors import ConfigError
 from dishctl.latent.config import CollectConfig, FitLatentConfig
 from dishctl.planning.config import CommandPlannerConfig, EvaluateConfig, NavigateConfig
 from dishctl.rl.config import ImitateConfig
 from dishctl.sim.config import EnvConfig
+
+
+MAX_ITERATIONS = 10  # the cap of L (`-L`) and of `--iter`
+
+
+def check_iteration(iteration: int, flag: str = "--iter") -> int:
+    """`iteration` if it is a DISH iteration l in 1..MAX_ITERATIONS, else `ConfigError`."""
+    if not 1 <= iteration <= MAX_ITERATIONS:
+        raise ConfigError(f"{flag} {iteration}: the DISH iteration l must be between 1 and {MAX_ITERATIONS} "
+                          "(the same cap as -L)")
+    return iteration
 
 
 class PipelineConfig(StrictModel):
@@ -51,7 +63,7 @@ class RunConfig(StrictModel):
     run: str = Field("default", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="Run name (folder under artifact_root).")
     artifact_root: Path = Field(Path("artifacts"), description="Root folder of the artifact store.")
     seed: int = Field(0, ge=0, description="The run's one seed; every stage derives its seed from it.")
-    iterations: int = Field(1, ge=1, le=10, description="L of Algorithm 2 (1 = DISH, 2 = DISH+).")
+    iterations: int = Field(1, ge=1, le=MAX_ITERATIONS, description="L of Algorithm 2 (1 = DISH, 2 = DISH+).")
     device: Literal["cpu", "cuda", "auto"] = Field("cpu", description="Torch device for learning and planning.")
     env: EnvConfig = Field(default_factory=EnvConfig, description="The humanoid imitation environment.")
     imitate: ImitateConfig = Field(default_factory=ImitateConfig, description="Low-level policy training (PPO).")

@@ -247,8 +247,10 @@ class StageWriter:
     """
 
     def __init__(self, store: "ArtifactStore", key: ArtifactKey, config: Any, inputs: list[Artifact],
-                 seed: int | None, force: bool, validate: Callable[[Path], None] | None = None):
+                 seed: int | None, force: bool, validate: Callable[[Path], None] | None = None,
+                 replace_because: str | None = None):
         self.store, self.key, self.seed, self.force = store, key, seed, force
+        self.replace_because = replace_because
         self.config = _to_jsonable(config)
         self.inputs = inputs
         self.validate = validate
@@ -280,10 +282,11 @@ class StageWriter:
                 old, why = None, f"its manifest is unreadable ({exc})"
             else:
                 why = self.store.stale_reason(old, self.config, self.inputs) if old is not None else "it is unfinished"
+            why = why or self.replace_because
             if why is None and not self.force:
                 # A finished artifact made from this very config and these inputs is never redone
-                # without --force; a stale one (config or inputs changed) is rebuilt, as `dvc repro`
-                # does, and the old one is kept aside.
+                # without --force (or a stage's stated reason, such as extending it); a stale one
+                # (config or inputs changed) is rebuilt, as `dvc repro` does, and the old one is kept aside.
                 raise ArtifactError(f"artifact {self.key.id} already exists and is up to date; pass --force to redo it")
             why = why or "--force"
             if self.store.is_frozen(self.key.run) and not self.force:
@@ -401,8 +404,10 @@ class ArtifactStore:
 
     def writer(self, key: ArtifactKey, config: Any, inputs: list[Artifact] | None = None, *,
                seed: int | None = None, force: bool = False,
-               validate: Callable[[Path], None] | None = None) -> StageWriter:
-        return StageWriter(self, key, config, list(inputs or []), seed, force, validate)
+               validate: Callable[[Path], None] | None = None, replace_because: str | None = None) -> StageWriter:
+        """The writer of `key` (see `StageWriter`). `replace_because`: why a stage replaces an
+        up-to-date finished artifact (imitate extending a run), which a frozen run still refuses."""
+        return StageWriter(self, key, config, list(inputs or []), seed, force, validate, replace_because)
 
     # ------------------------------------------------------------------ locking, freezing
     def _lock(self, key: ArtifactKey) -> int:
@@ -475,9 +480,18 @@ class ArtifactStore:
             raise ArtifactError(f"artifact {aid}: corrupt manifest: 'inputs' must be a list of {{id, digest}}")
         return Artifact(aid, path, manifest)
 
+    @staticmethod
+    def _has_manifest(aid: str, path: Path) -> bool:
+        """Whether `path` holds a manifest; `ArtifactError` naming the folder if it cannot be read."""
+        try:
+            return (path / MANIFEST).is_file()
+        except OSError as exc:  # e.g. a folder of another user's, mode 700
+            raise ArtifactError(f"artifact {aid}: cannot read its folder {path} "
+                                f"({exc.strerror or type(exc).__name__})") from None
+
     def find(self, key: ArtifactKey) -> Artifact | None:
         p = self.path_of(key)
-        return self._read(key.id, p) if (p / MANIFEST).is_file() else None
+        return self._read(key.id, p) if self._has_manifest(key.id, p) else None
 
     def problems(self, art: Artifact) -> list[str]:
         """What is wrong with an artifact's payload ('<file>: <why>'), using the per-process hash cache."""
@@ -502,7 +516,7 @@ class ArtifactStore:
         `ArtifactError` if missing, corrupt or of another stage."""
         aid = key_or_id.id if isinstance(key_or_id, ArtifactKey) else str(key_or_id).strip("/")
         path = self.root / aid
-        if ".." in Path(aid).parts or not (path / MANIFEST).is_file():
+        if ".." in Path(aid).parts or not self._has_manifest(aid, path):
             raise ArtifactError(self._missing(aid, path, key_or_id if isinstance(key_or_id, ArtifactKey) else None))
         art = self._read(aid, path)
         if stage is not None and art.stage != stage:
@@ -517,8 +531,11 @@ class ArtifactStore:
         if ".." in parts or len(parts) != 3 or not parts[1].startswith("iter-"):
             return msg + " (artifact ids look like <run>/iter-<l>/<stage>[-<variant>])"
         run, it, name = parts
-        elsewhere = [r.name for r in sorted(self.root.iterdir()) if r.is_dir() and r.name != run
-                     and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
+        try:
+            elsewhere = [r.name for r in sorted(self.root.iterdir()) if r.is_dir() and r.name != run
+                         and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
+        except OSError:  # another run's folder is unreadable: no hint from there
+            elsewhere = []
         stage = key.stage if key else next((s for s in sorted(_MAKES, key=len, reverse=True)
                                             if name == s or name.startswith(s + "-")), None)
         hints = []
@@ -563,18 +580,20 @@ class ArtifactStore:
 
     def iter_artifacts(self) -> Iterator[tuple[str, str, Path]]:
         """(id, status, path) for every artifact folder: status 'complete', 'partial' or 'corrupt'
-        (a folder that cannot be listed, or has no manifest)."""
+        (a run, iteration or artifact folder that cannot be read is one 'corrupt' entry, not an error)."""
         if not self.root.is_dir():
             return
 
         def dirs(p: Path) -> list[Path]:
-            try:
-                return sorted(c for c in p.iterdir() if c.is_dir())
-            except OSError:
-                return []
+            return sorted(c for c in p.iterdir() if c.is_dir())
 
         for run in (p for p in dirs(self.root) if not p.name.startswith(".")):
-            for it in (p for p in dirs(run) if p.name.startswith("iter-")):
+            try:
+                iters = [p for p in dirs(run) if p.name.startswith("iter-")]
+            except OSError:
+                yield run.name, "corrupt", run
+                continue
+            for it in iters:
                 try:
                     children = sorted(it.iterdir())
                 except OSError:
@@ -583,17 +602,32 @@ class ArtifactStore:
                 for st in children:
                     if not st.is_dir() or st.name.startswith((".trash-", _REPLACED)):
                         continue
+                    aid = f"{run.name}/{it.name}/{st.name}"
                     if st.name.startswith(_PARTIAL):
                         yield f"{run.name}/{it.name}/{st.name[len(_PARTIAL):]}", "partial", st
-                    elif (st / MANIFEST).is_file():
-                        yield f"{run.name}/{it.name}/{st.name}", "complete", st
+                        continue
+                    try:
+                        complete = (st / MANIFEST).is_file()
+                    except OSError:
+                        yield aid, "corrupt", st
+                        continue
+                    if complete:
+                        yield aid, "complete", st
+
+    @staticmethod
+    def _unreadable(path: Path) -> str:
+        try:
+            os.listdir(path)
+        except OSError as exc:
+            return f"unreadable folder ({exc.strerror or type(exc).__name__})"
+        return "unreadable folder"
 
     def entries(self) -> list[Entry]:
         """Every artifact folder; one unreadable manifest is a 'corrupt' entry, not an error."""
         out = []
         for aid, status, path in self.iter_artifacts():
             if status != "complete":
-                out.append(Entry(aid, status, path, problem="unreadable folder" if status == "corrupt" else None))
+                out.append(Entry(aid, status, path, problem=self._unreadable(path) if status == "corrupt" else None))
                 continue
             try:
                 out.append(Entry(aid, status, path, self._read(aid, path)))
@@ -612,7 +646,11 @@ class ArtifactStore:
             try:
                 arts: list[Any] = [self.get(aid, check=False)]
             except (ArtifactError, SchemaError) as exc:
-                if not (self.root / aid.strip("/") / MANIFEST).is_file():
+                try:
+                    present = (self.root / aid.strip("/") / MANIFEST).is_file()
+                except OSError:
+                    present = False  # an unreadable folder: get's message says so
+                if not present:
                     raise
                 return [(aid.strip("/"), [f"manifest: {exc}"])]
         else:

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import importlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 from dishctl.errors import NotBuiltError
 
-from dishctl.store import Artifact, ArtifactKey, ArtifactStore
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
+
+TB_DIR = "tb"  # TensorBoard events inside an artifact, beside its CSV log
 
 
 class Progress(Protocol):
@@ -41,6 +44,30 @@ def reuse_or_none(store: ArtifactStore, key: ArtifactKey, stage_cfg: Any, inputs
 
 
 ProgressFn = Callable[..., None]
+
+
+def note(progress: Any, text: str) -> None:
+    """One line for the user now, through the progress callback's `note` if it has one (the CLI's
+    adapter prints it above its bars)."""
+    fn = getattr(progress, "note", None)
+    if callable(fn):
+        fn(text)
+
+
+@contextmanager
+def tensorboard_scalars(w: StageWriter, progress: Any, step_key: str, groups: list[tuple[str, tuple[str, ...]]],
+                        **kw: Any) -> Iterator[Callable[[dict[str, Any]], None] | None]:
+    """The row callback writing TensorBoard scalars into <artifact>/tb (None without the optional
+    extra), announced through `note` as the run starts; closed (flushed) before the artifact is hashed."""
+    from dishctl.tblog import open_scalar_log
+
+    log, line = open_scalar_log(w.dir / TB_DIR, step_key, groups, watch=w.store.root / w.key.run, **kw)
+    note(progress, line)
+    try:
+        yield log
+    finally:
+        if log is not None:
+            log.close()
 
 
 def load_stage(name: str) -> ModuleType:

@@ -28,9 +28,12 @@ from dishctl.latent.quality import quality_report
 from dishctl.latent.rollouts import read_episodes, read_windows
 from dishctl.latent.train import fit, plot_curve, plot_rollouts, write_curve_csv
 from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress, reuse_or_none
+from stages._common import StageResult, no_progress, reuse_or_none, tensorboard_scalars
 
 MODEL_FILE = "model.pt"
+# TensorBoard tags of curve.csv's columns, at step = epoch: train/<x> and held/<x> for train_<x> / held_<x>
+TB_GROUPS = [("train", ("train_",)), ("held", ("held_",)), ("perf", ("windows_per_s", "epoch_s", "skipped_batches")),
+             ("schedule", ("lr",))]
 
 
 def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = False, progress=no_progress,
@@ -67,7 +70,9 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
         if len(held) == 0:
             held = train
         init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
-        res = fit(train, held, fc, progress=progress, checkpoint=w.dir / "train_state.pt", model=init)
+        with tensorboard_scalars(w, progress, "epoch", TB_GROUPS, strip_prefix=True) as scalars:
+            res = fit(train, held, fc, progress=progress, checkpoint=w.dir / "train_state.pt", model=init,
+                      scalars=scalars)
         res.model.save(w.dir / MODEL_FILE)
         write_curve_csv(res.curve, w.dir / "curve.csv")
         plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")

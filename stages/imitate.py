@@ -17,9 +17,15 @@ from typing import Any
 from dishctl.errors import ConfigError
 from dishctl.planning.commander import CommandPlannerSpec
 from dishctl.rl.config import ImitateConfig
-from dishctl.rl.train import DEEPMIMIC_PREFIX, train
+from dishctl.rl.train import DEEPMIMIC_PREFIX, TIMING_COLUMNS, train
 from dishctl.store import ArtifactKey, ArtifactStore
-from stages._common import StageResult, no_progress
+from stages._common import StageResult, no_progress, tensorboard_scalars
+
+# TensorBoard tags of train_log.csv's columns, at step = samples: losses/, perf/, eval/, schedule/,
+# and charts/ for the rest (returns, episode lengths, falls, reward per step)
+TB_GROUPS = [("losses", ("actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std",
+                         "value_mean", "target_mean")),
+             ("perf", TIMING_COLUMNS), ("eval", ("eval_",)), ("schedule", ("exp_", "actor_lr", "actor_trained"))]
 
 
 def _imitate_config(cfg: Any, iteration: int, backend: str | None, ray_address: str | None) -> ImitateConfig:
@@ -82,12 +88,16 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
     done = store.up_to_date(key, stage_cfg, inputs) if not force else None
     if done is not None and int(done.metrics.get("samples", 0)) >= ic.total_samples:
         return StageResult(done, up_to_date=True)
-    with store.writer(key, stage_cfg, inputs, seed=ic.seed, force=force or done is not None) as w:
+    # a finished run asked for more samples is extended, which replaces it: refused in a frozen run without --force
+    extend = None if done is None else f"it is extended from {int(done.metrics.get('samples', 0))} to {ic.total_samples} samples"
+    with store.writer(key, stage_cfg, inputs, seed=ic.seed, force=force, replace_because=extend) as w:
         if done is not None and resume and not (w.dir / "latest.pt").is_file():
             for name in done.manifest.get("files", {}):  # extend the finished run from its last checkpoint
+                (w.dir / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(done.path / name, w.dir / name)
-        res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg,
-                    command_planner=planner_spec)
+        with tensorboard_scalars(w, progress, "samples", TB_GROUPS) as scalars:
+            res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg,
+                        command_planner=planner_spec, scalars=scalars)
         row = res.last_row
         w.metrics.update(
             iterations=res.iteration, samples=res.samples, wall_s=round(res.wall_s, 1), worker_restarts=res.restarts,

@@ -12,16 +12,26 @@ A policy is any callable `policy(s (197,), h (n_h,)) -> a (36,)`.
 
 Episode i gets its own seed from (seed, i), so a collection is reproducible whatever the number of
 workers; episodes are written in index order. Memory holds at most a few episodes per worker.
+
+Workers (`_EpisodePool`): an exception inside an episode (a bad policy name, a corrupt checkpoint)
+is raised in the parent once, never retried: a restart cannot fix it. A worker that dies (killed,
+out of memory, a crash in C) or stays silent past the job timeout is replaced and its episode
+retried once on the fresh worker, the same episode from the same seed; an episode that loses its
+worker twice stops the collection with one line. Nothing waits without a bound.
 """
 
 from __future__ import annotations
 
 import importlib
 import multiprocessing as mp
+import signal
 import time
+import traceback
+from collections import deque
 from dataclasses import asdict, dataclass, field
+from multiprocessing.connection import wait
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -132,6 +142,151 @@ def _worker_job(job: tuple[int, int, np.ndarray, int]) -> tuple[int, EpisodeData
     return i, run_episode(_W["env"], _W["policy"], h, seed, _W["task_h"], schedule)
 
 
+def _worker_main(conn: Any, env_config: dict, policy: PolicySpec) -> None:
+    """Loop of one pool worker: say ('ready',) once built, then receive a job (None: stop) and send
+    ('ok', (i, episode)) or ('error', i, exception, traceback)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it ends its workers
+    _worker_init(env_config, policy)
+    conn.send(("ready",))
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            break
+        if job is None:
+            break
+        try:
+            msg: tuple = ("ok", _worker_job(job))
+        except Exception as exc:  # noqa: BLE001  (raised by the parent, once)
+            msg = ("error", job[0], exc, traceback.format_exc())
+        try:
+            conn.send(msg)
+        except Exception as exc:  # noqa: BLE001  (an exception that does not pickle: send its text)
+            conn.send(("error", job[0], DataError(f"collect worker: {type(exc).__name__}: {exc}"), ""))
+    if _W.get("env") is not None:
+        _W["env"].close()
+
+
+def _exit_reason(code: int | None) -> str:
+    if code is None:
+        return "still running"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+class _EpisodePool:
+    """`n` spawned worker processes running `_worker_job`; `run(jobs)` yields (i, episode) in index
+    order. See the module docstring for what happens when a worker raises, dies or hangs."""
+
+    START_TIMEOUT_S = 300.0  # importing torch and building the env on a loaded machine: at least this
+
+    def __init__(self, n: int, env_config: dict, policy: PolicySpec, timeout_s: float):
+        self.ctx = mp.get_context("spawn")
+        self.env_config, self.policy, self.timeout_s = env_config, policy, timeout_s
+        self.restarts = 0
+        self.workers: list[dict[str, Any]] = [self._start() for _ in range(n)]
+
+    def _start(self) -> dict[str, Any]:
+        parent, child = self.ctx.Pipe()
+        p = self.ctx.Process(target=_worker_main, args=(child, self.env_config, self.policy), daemon=True,
+                             name="dishctl-collect")
+        p.start()
+        child.close()
+        return {"proc": p, "conn": parent, "job": None, "since": 0.0, "ready": False}
+
+    def _kill(self, w: dict[str, Any]) -> None:
+        if w["proc"].is_alive():
+            w["proc"].kill()
+        w["proc"].join(5)
+        w["conn"].close()
+
+    def run(self, jobs: Iterable[tuple[int, int, np.ndarray, int]]) -> Iterator[tuple[int, EpisodeData]]:
+        todo, retry = iter(jobs), deque()
+        lost: dict[int, str] = {}  # episode -> how its first worker died
+        ready: dict[int, EpisodeData] = {}
+        next_i, exhausted = 0, False
+        window = 2 * len(self.workers)  # episodes held out of order at most
+        while True:
+            for w in self.workers:
+                if w["job"] is not None:
+                    continue
+                if not w["proc"].is_alive():  # died between episodes: nothing lost, a fresh one takes its place
+                    self._kill(w)
+                    self.restarts += 1
+                    w.update(self._start())
+                job = retry.popleft() if retry else None
+                if job is None and not exhausted:
+                    job = next(todo, None)
+                    exhausted = job is None
+                if job is None or job[0] >= next_i + window:
+                    if job is not None:
+                        retry.appendleft(job)
+                    continue
+                w["job"], w["since"] = job, time.monotonic()
+                try:
+                    w["conn"].send(job)
+                except OSError:
+                    pass  # it died just now: found below, and the episode retried
+            busy = [w for w in self.workers if w["job"] is not None]
+            if not busy:
+                return
+            wait([x for w in busy for x in (w["conn"], w["proc"].sentinel)], timeout=1.0)
+            for w in busy:
+                try:
+                    msg = w["conn"].recv() if w["conn"].poll() else None
+                except (EOFError, OSError):
+                    msg = None
+                if msg is not None and msg[0] == "ready":
+                    w["since"], w["ready"] = time.monotonic(), True  # its episode's time starts now
+                elif msg is not None and msg[0] == "ok":
+                    i, ep = msg[1]
+                    ready[i] = ep
+                    w["job"] = None
+                elif msg is not None:  # deterministic: the same would happen on any worker
+                    exc = msg[2]
+                    if msg[3] and hasattr(exc, "add_note"):
+                        exc.add_note(f"in collect worker pid {w['proc'].pid}:\n{msg[3]}")
+                    raise exc
+                else:
+                    limit = self.timeout_s if w["ready"] else max(self.timeout_s, self.START_TIMEOUT_S)
+                    if not w["proc"].is_alive():
+                        self._replace(w, _exit_reason(w["proc"].exitcode), lost, retry)
+                    elif time.monotonic() - w["since"] > limit:
+                        self._replace(w, f"no answer within {limit:.0f} s" if w["ready"] else
+                                      f"not started within {limit:.0f} s", lost, retry)
+            while next_i in ready:
+                yield next_i, ready.pop(next_i)
+                next_i += 1
+
+    def _replace(self, w: dict[str, Any], why: str, lost: dict[int, str], retry: deque) -> None:
+        job = w["job"]
+        i = job[0]
+        self._kill(w)
+        if i in lost:
+            raise DataError(f"collect-rollouts: episode {i} (seed {job[1]}) lost its worker twice ({lost[i]}, then "
+                            f"{why}); stopped, nothing was written (--verbose shows the workers' own output)")
+        lost[i] = why
+        self.restarts += 1
+        retry.appendleft(job)
+        w.update(self._start(), job=None)
+
+    def close(self) -> None:
+        for w in self.workers:
+            try:
+                if w["proc"].is_alive() and w["job"] is None:
+                    w["conn"].send(None)
+            except (OSError, ValueError):
+                pass
+        for w in self.workers:
+            if w["job"] is None:
+                w["proc"].join(5)
+            self._kill(w)
+
+
 def _jobs(cfg: CollectConfig, seed: int, control_dt: float, n_h: int):
     n_steps = int(round(cfg.episode_seconds / control_dt))
     for i in range(cfg.episodes):
@@ -141,10 +296,13 @@ def _jobs(cfg: CollectConfig, seed: int, control_dt: float, n_h: int):
 
 
 def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config: Any = None,
-            seed: int | None = None, progress: Callable[..., None] | None = None) -> dict[str, Any]:
+            seed: int | None = None, progress: Callable[..., None] | None = None,
+            job_timeout_s: float | None = None) -> dict[str, Any]:
     """Collect cfg.episodes rollouts into `path`; returns the file's summary (episodes, steps,
-    windows, falls, steps/s). `env_config` is an EnvConfig (or dict); its episode length and
-    feature set are taken from `cfg`."""
+    windows, falls, steps/s, worker restarts). `env_config` is an EnvConfig (or dict); its episode
+    length and feature set are taken from `cfg`. `job_timeout_s`: how long a worker may take to start,
+    or to run one episode, before it counts as hung (default: 600 s, or 30 s per simulated second
+    if longer)."""
     from dishctl.sim import features as feats
     from dishctl.sim.config import EnvConfig
 
@@ -165,14 +323,15 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
     t0 = time.perf_counter()
     steps = falls = 0
     jobs = _jobs(cfg, seed, control_dt, env_cfg.n_h)
+    timeout_s = job_timeout_s if job_timeout_s is not None else max(600.0, 30.0 * cfg.episode_seconds)
     with writer:
         if cfg.workers == 1:
             _worker_init(env_dict, policy)
-            results = (_worker_job(j) for j in jobs)
+            results: Iterator[tuple[int, EpisodeData]] = (_worker_job(j) for j in jobs)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(cfg.workers, initializer=_worker_init, initargs=(env_dict, policy))
-            results = pool.imap(_worker_job, jobs, chunksize=1)  # in index order
+            pool = _EpisodePool(cfg.workers, env_dict, policy, timeout_s)
+            results = pool.run(jobs)  # in index order
         try:
             for done, (i, ep) in enumerate(results, start=1):
                 if not (np.isfinite(ep.x).all() and np.isfinite(ep.a).all()):
@@ -181,15 +340,15 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
                 steps += len(ep)
                 falls += int(ep.fell)
                 if progress is not None:
+                    restarts = {"restarts": pool.restarts} if pool is not None and pool.restarts else {}
                     progress(done, cfg.episodes, "collect-rollouts", falls=falls,
-                             steps_per_s=steps / max(time.perf_counter() - t0, 1e-9))
+                             steps_per_s=steps / max(time.perf_counter() - t0, 1e-9), **restarts)
         finally:
             if pool is not None:
-                pool.terminate()
-                pool.join()
+                pool.close()
             else:
                 if _W.get("env") is not None:
                     _W["env"].close()
                 _W.clear()
     return {**writer.summary, "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9),
-            "wall_s": time.perf_counter() - t0}
+            "wall_s": time.perf_counter() - t0, "worker_restarts": pool.restarts if pool is not None else 0}

@@ -206,11 +206,13 @@ def matmul_precision(mode: str):
 
 
 def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
-        checkpoint: str | Path | None = None, model: InternalModel | None = None) -> FitResult:
+        checkpoint: str | Path | None = None, model: InternalModel | None = None,
+        scalars: Callable[[dict[str, float]], None] | None = None) -> FitResult:
     """Fit cfg.model on `train` until the held-out objective stops improving, evaluating on `held`.
 
     `model`: start from these weights and this normalisation (a warm start) instead of a fresh
     model. Resumes from `checkpoint` if it exists (the resumed run continues the same schedule).
+    `scalars` is called with every row of the curve as it is made (e.g. a `dishctl.tblog.ScalarLog`).
 
     Subnormal floats are flushed to zero while fitting: the particle weights put gradients of
     1e-38 and below on most particles, x86 CPUs compute on subnormals many times slower, and
@@ -218,7 +220,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     torch.set_flush_denormal(True)
     try:
         with matmul_precision(cfg.matmul_precision):
-            return _fit(train, held, cfg, progress, checkpoint, model)
+            return _fit(train, held, cfg, progress, checkpoint, model, scalars)
     finally:
         torch.set_flush_denormal(False)  # torch's (and the CPU's) default
 
@@ -229,7 +231,8 @@ def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
 
 
 def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None,
-         checkpoint: str | Path | None, model: InternalModel | None) -> FitResult:
+         checkpoint: str | Path | None, model: InternalModel | None,
+         scalars: Callable[[dict[str, float]], None] | None = None) -> FitResult:
     _check_windows(train, cfg, "training windows")
     _check_windows(held, cfg, "held-out windows")
     # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.
@@ -314,6 +317,8 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
                     prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
             converged = cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
         curve.append(row)
+        if scalars is not None:
+            scalars(row)
         prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
         if progress is not None:
             info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s", "lr") if k in row}

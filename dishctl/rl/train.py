@@ -210,7 +210,8 @@ def read_log(path: str | Path) -> list[dict[str, float]]:
 
 def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = None, resume: bool = False,
           progress: Callable[..., None] | None = None, env_config: Any = None,
-          stop_after_iterations: int | None = None, command_planner: Any = None) -> TrainResult:
+          stop_after_iterations: int | None = None, command_planner: Any = None,
+          scalars: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
     """Multi-task PPO of pi(a|s,h) (paper Alg. 2 line 'train the policy', iteration l = config.iteration).
 
     init: 'deepmimic:humanoid3d_walk' or an imitate checkpoint path (ignored when resuming from an
@@ -218,7 +219,8 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     every iteration. stop_after_iterations: return (after checkpointing) once that many iterations
     ran in this call, as an interruption would (tests).
     command_planner: a `dishctl.planning.commander.CommandPlannerSpec` (required at iteration >= 2):
-    every sampling worker plans h with it on the iteration l-1 internal model."""
+    every sampling worker plans h with it on the iteration l-1 internal model.
+    scalars: called with every row written to the log (e.g. a `dishctl.tblog.ScalarLog`)."""
     if config.iteration >= 2 and command_planner is None:
         raise ConfigError(f"imitate --iter {config.iteration}: the commands h come from the planner of iteration "
                           f"{config.iteration - 1}'s internal model, and none was given (command_planner)")
@@ -334,6 +336,8 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
                     row.update(evaluator(learner))
                 writer.writerow(row)
                 logf.flush()
+                if scalars is not None:
+                    scalars(row)
                 last_row = row
                 boundary = iteration % config.checkpoint_every == 0
                 finished = samples >= config.total_samples

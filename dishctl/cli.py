@@ -212,7 +212,7 @@ class RichProgress:
 
     def note(self, text: str) -> None:
         """One line above the bars (a stage saying where its live logs go)."""
-        (self.bar.console if self.tasks else err).print(text, highlight=False, soft_wrap=True)
+        (self.bar.console if self.tasks else err).print(text, markup=False, highlight=False, soft_wrap=True)
 
     def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:
         desc = description or "working"

@@ -69,8 +69,8 @@ def available() -> str | None:
     """None when TensorBoard scalars can be written here, else why not (one short phrase)."""
     try:
         from torch.utils.tensorboard import SummaryWriter  # noqa: F401
-    except ImportError as exc:  # torch's wrapper needs the `tensorboard` package
-        return f"the tensorboard package is not installed ({type(exc).__name__})"
+    except ImportError:  # torch's wrapper needs the `tensorboard` package
+        return "the tensorboard package is not installed"
     return None
 
 
@@ -80,7 +80,7 @@ def open_scalar_log(log_dir: str | Path, step_key: str, groups: Iterable[tuple[s
     `watch`: the folder to give `tensorboard --logdir` (default: log_dir)."""
     why = available()
     if why is not None:
-        return None, f"TensorBoard scalars: off, {why}; {INSTALL_HINT} for live curves (the CSV log has every number)"
+        return None, f"TensorBoard scalars: off ({why}: {INSTALL_HINT} for live curves; the CSV log has every number)"
     return ScalarLog(log_dir, step_key, groups, **kw), \
         f"TensorBoard scalars: {log_dir} (watch with `tensorboard --logdir {watch or log_dir}`)"
 

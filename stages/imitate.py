@@ -85,16 +85,21 @@ def run(cfg: Any, store: ArtifactStore, *, iteration: int = 1, force: bool = Fal
                  "env": env_cfg.model_dump(mode="json") if env_cfg is not None else None, "init": init}
     if cp is not None:
         stage_cfg["command_planner"] = cp.model_dump(mode="json")
-    done = store.up_to_date(key, stage_cfg, inputs) if not force else None
-    if done is not None and int(done.metrics.get("samples", 0)) >= ic.total_samples:
+    done = store.up_to_date(key, stage_cfg, inputs)
+    have = int(done.metrics.get("samples", 0)) if done is not None else 0
+    if done is not None and have >= ic.total_samples and not force:
         return StageResult(done, up_to_date=True)
-    # a finished run asked for more samples is extended, which replaces it: refused in a frozen run without --force
-    extend = None if done is None else f"it is extended from {int(done.metrics.get('samples', 0))} to {ic.total_samples} samples"
-    with store.writer(key, stage_cfg, inputs, seed=ic.seed, force=force, replace_because=extend) as w:
-        if done is not None and resume and not (w.dir / "latest.pt").is_file():
-            for name in done.manifest.get("files", {}):  # extend the finished run from its last checkpoint
+    # a finished run asked for more samples is extended from its last checkpoint (with --force too: force
+    # only allows the replacement); extending replaces it, which a frozen run refuses without --force
+    extend = done if done is not None and have < ic.total_samples and resume else None
+    why = (f"it is extended from {have} to {ic.total_samples} samples" if extend is not None else
+           f"it is trained again from scratch for {ic.total_samples} samples (--no-resume)"
+           if done is not None and have < ic.total_samples else None)
+    with store.writer(key, stage_cfg, inputs, seed=ic.seed, force=force, replace_because=why) as w:
+        if extend is not None and not (w.dir / "latest.pt").is_file():
+            for name in extend.manifest.get("files", {}):
                 (w.dir / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(done.path / name, w.dir / name)
+                shutil.copy2(extend.path / name, w.dir / name)
         with tensorboard_scalars(w, progress, "samples", TB_GROUPS) as scalars:
             res = train(ic, w.dir, init=init_path or init, resume=resume, progress=progress, env_config=env_cfg,
                         command_planner=planner_spec, scalars=scalars)

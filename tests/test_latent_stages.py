@@ -84,3 +84,17 @@ def test_fit_latent_warm_starts_from_the_previous_iteration(run_cfg):
     cold = cfg.model_copy(update={"fit_latent": cfg.fit_latent.model_copy(update={"warm_start": False})})
     sas = fit_stage.run(cold, store, iteration=2, model="sas", rollouts="t/iter-1/collect-rollouts").artifact
     assert "warm_start" not in sas.metrics and len(sas.manifest["inputs"]) == 1
+
+
+def test_fit_latent_writes_tensorboard_scalars_per_epoch(run_cfg):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg, store = run_cfg
+    art = store.get("t/iter-1/fit-latent-dish")
+    assert any(name.startswith("tb/events.out.tfevents.") for name in art.manifest["files"])
+    acc = EventAccumulator(str(art.path / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"train/loss", "held/elbo", "held/recon_rms", "perf/windows_per_s", "schedule/lr"} <= tags
+    assert [e.step for e in acc.Scalars("held/elbo")] == [1, 2]  # one point per epoch, as in curve.csv

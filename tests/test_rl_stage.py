@@ -43,3 +43,32 @@ def test_imitate_iteration_2_names_the_missing_iteration_1_inputs(tmp_path):
     imitate.run(cfg, store)
     with pytest.raises(ArtifactError, match="t/iter-1/fit-latent-dish"):  # the planner's model
         imitate.run(cfg, store, iteration=2)
+
+
+def test_extending_a_frozen_run_needs_force_and_keeps_the_old_one(tmp_path):
+    """Asking a finished imitate run for more samples replaces it: a frozen run refuses that without
+    --force (it used to pass a force of its own), and with --force extends it, keeping the old one."""
+    import pytest
+
+    from dishctl.errors import ArtifactError
+
+    store = ArtifactStore(tmp_path / "artifacts")
+    cfg = SimpleNamespace(run="t", seed=3, device=None, env=None, imitate=toy_config(total_samples=1024))
+    imitate.run(cfg, store)
+    store.freeze("t")
+    manifest = (store.root / "t/iter-1/imitate/manifest.json").read_bytes()
+    more = SimpleNamespace(**{**vars(cfg), "imitate": toy_config(total_samples=2048)})
+    for resume in (True, False):
+        with pytest.raises(ArtifactError) as exc:
+            imitate.run(more, store, resume=resume)
+        msg = str(exc.value)
+        assert "frozen run 't'" in msg and "t/iter-1/imitate" in msg and "--force" in msg
+        assert ("extended from 1024 to 2048 samples" if resume else "from scratch") in msg
+    assert (store.root / "t/iter-1/imitate/manifest.json").read_bytes() == manifest
+    assert not list(store.root.glob("t/iter-1/.replaced/*"))
+    res = imitate.run(more, store, force=True)  # force lifts the freeze; the run is still extended
+    rows = read_log(res.artifact.path / "train_log.csv")
+    assert res.artifact.metrics["samples"] == 2048 and [int(r["iteration"]) for r in rows] == [1, 2]
+    kept = store.root / res.artifact.manifest["extra"]["replaced"]["kept_at"]
+    assert (kept / "manifest.json").read_bytes() == manifest
+    assert "extended from 1024 to 2048" in res.artifact.manifest["extra"]["replaced"]["why"]

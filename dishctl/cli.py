@@ -18,6 +18,7 @@ from typing import Any, Callable, Iterator, Optional
 import typer
 from rich import box
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -56,7 +57,7 @@ RootOpt = typer.Option(None, "--artifacts", help="Artifact root (default from co
 
 
 def _fail(exc: DishError) -> None:
-    err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=getattr(exc, "exit_code", 2))
 
 
@@ -74,13 +75,13 @@ def _guard(fn: Callable[[], Any]) -> Any:
         if _STATE["verbose"]:
             raise
         where = f"{exc.filename}: " if exc.filename else ""
-        err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(f'{where}{exc.strerror or exc}')}", highlight=False, soft_wrap=True)
         raise typer.Exit(code=2)
     except Exception as exc:  # noqa: BLE001  (a bug: one line for the user, the traceback with --verbose)
         if _STATE["verbose"]:
             raise
         first = (str(exc).strip().splitlines() or [""])[0][:300]
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {first} (rerun with --verbose for the traceback)",
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(first)} (rerun with --verbose for the traceback)",
                   highlight=False, soft_wrap=True)
         raise typer.Exit(code=1)
 
@@ -547,7 +548,7 @@ def artifacts_verify(
             if problems:
                 bad += 1
                 for p in problems:
-                    err.print(f"[bold red]corrupt[/]: {aid}: {p}", highlight=False)
+                    err.print(f"[bold red]corrupt[/]: {escape(f'{aid}: {p}')}", highlight=False, soft_wrap=True)
             else:
                 out.print(f"[green]ok[/]: {aid}")
         out.print(f"{len(results)} artifacts checked, {bad} corrupt")

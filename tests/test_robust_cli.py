@@ -48,6 +48,10 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str, int]]:
         (["collect-rollouts", "--config", str(empty), *root], "config file is empty", 2),
         (["collect-rollouts", "--config", str(tmp), *root], "is a folder", 2),
         (["pipeline", *s, "-L", "99"], "field 'iterations'", 2),
+        (["pipeline", *s, "-L", "0"], "field 'iterations'", 2),
+        (["collect-rollouts", *s, "--iter", "11"], "--iter 11: the DISH iteration l must be between 1 and 10", 2),
+        (["imitate", *s, "--iter", "99"], "--iter 99: the DISH iteration l must be between 1 and 10", 2),
+        (["fit-latent", *s, "--iter", "0"], "--iter 0", 2),
         (["imitate", *s, "--set", "imitate.ppo.reward_max=.nan"], "field 'imitate.ppo.reward_max'", 2),
         (["collect-rollouts", *s, "--set", "collect.episode_seconds=.inf"], "field 'collect.episode_seconds'", 2),
         (["navigate", *s, "--set", "navigate.crash_penalty=.inf"], "field 'navigate.crash_penalty'", 2),
@@ -72,7 +76,7 @@ def test_bad_inputs_one_line(tmp_path):
         assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.output, (argv, lines)
         assert time.perf_counter() - t0 < 30, argv  # refused before any simulation
         clear += 1
-    assert clear == len(cases) >= 14
+    assert clear == len(cases) >= 18
 
 
 def test_video_extra_checked_before_simulation(tmp_path):
@@ -208,3 +212,82 @@ def test_sampler_deterministic_error_raised_once_not_restarted():
         with pytest.raises(WorkerFailure, match="sampler worker 0 raised") as exc:
             local.sample(bad, 5)
         assert local.restarts == 0 and "\n" not in str(exc.value)
+
+
+# ---------------------------------------------------------------------- permission denied
+def _file_modes_bind() -> list[str]:
+    """A command prefix under which file modes bind. Root ignores them (CAP_DAC_OVERRIDE), and these
+    tests run as root in CI: drop that and CAP_DAC_READ_SEARCH from the child with setpriv, so a
+    folder of mode 000 is as unreadable to it as another user's is to a researcher."""
+    if os.geteuid() != 0:
+        return []
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("running as root without setpriv (util-linux): no way to make a folder unreadable to root")
+    prefix = [setpriv, "--bounding-set", "-dac_override,-dac_read_search"]
+    if subprocess.run([*prefix, "true"], capture_output=True).returncode != 0:
+        pytest.skip("setpriv cannot drop capabilities here (no CAP_SETPCAP)")
+    return prefix
+
+
+_CHILD = """
+import json, sys
+from typer.testing import CliRunner
+from dishctl.cli import app
+runner = CliRunner()
+out = []
+for argv in json.loads(sys.argv[1]):
+    r = runner.invoke(app, argv)
+    out.append([r.exit_code, r.stdout, r.stderr])
+print("RESULTS" + json.dumps(out))
+"""
+
+
+def test_permission_denied_is_one_line_naming_the_folder(tmp_path):
+    """Unreadable artifact folders and files, unwritable roots and iteration folders (the audit saw
+    PermissionError tracebacks as a non-root user): one line each, and `ls` / `verify` go on."""
+    prefix = _file_modes_bind()
+    store = ArtifactStore(tmp_path / "a")
+    for run, stage, name in (("smoke", "imitate", "latest.pt"), ("smoke", "collect-rollouts", "rollouts.h5"),
+                             ("other", "imitate", "latest.pt"), ("iterro", "imitate", "latest.pt")):
+        with store.writer(ArtifactKey(run, 1, stage), {"x": 1}) as w:
+            (w.dir / name).write_bytes(b"not read before the check")
+    a = tmp_path / "a"
+    (a / "smoke/iter-1/collect-rollouts/rollouts.h5").chmod(0)
+    (a / "iterro/iter-1").chmod(0o555)
+    (tmp_path / "ro").mkdir(0o555)
+    s = ["--config", SMOKE]
+    cases = [  # (argv, texts the one line must contain)
+        (["collect-rollouts", *s, "--artifacts", str(a)], ["smoke/iter-1/imitate", "cannot read its folder",
+                                                            "Permission denied"]),
+        (["artifacts", "show", "smoke/iter-1/imitate", "--artifacts", str(a)], ["cannot read its folder"]),
+        (["fit-latent", *s, "--artifacts", str(a)], ["rollouts.h5", "unreadable (Permission denied)"]),
+        (["imitate", *s, "--artifacts", str(tmp_path / "ro")], ["cannot create its folder or lock",
+                                                                 "Permission denied", str(tmp_path / "ro")]),
+        (["collect-rollouts", *s, "--run", "iterro", "--artifacts", str(a)],
+         [str(a / "iterro/iter-1/.partial-collect-rollouts"), "Permission denied"]),
+    ]
+    listing = [["artifacts", "ls", "--json", "--artifacts", str(a)], ["artifacts", "verify", "--artifacts", str(a)]]
+    (a / "smoke/iter-1/imitate").chmod(0)
+    try:
+        t0 = time.perf_counter()
+        child = subprocess.run([*prefix, sys.executable, "-c", _CHILD, json.dumps([c for c, _ in cases] + listing)],
+                               capture_output=True, text=True, cwd=REPO, timeout=300)
+    finally:
+        for p in (a / "smoke/iter-1/imitate", a / "iterro/iter-1", tmp_path / "ro"):
+            p.chmod(0o755)
+    assert child.returncode == 0 and "RESULTS" in child.stdout, child.stderr[-2000:]
+    results = json.loads(child.stdout.split("RESULTS", 1)[1])
+    for (argv, needles), (code, _, stderr) in zip(cases, results):
+        lines = [ln for ln in stderr.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, (argv, stderr)
+        assert all(n in lines[0] for n in needles), (argv, lines[0])
+    assert time.perf_counter() - t0 < 120  # every case stopped before any simulation
+    (ls_code, ls_out, _), (v_code, v_out, v_err) = results[len(cases):]
+    rows = {r["id"]: r for r in json.loads(ls_out)}
+    assert ls_code == 0 and rows["other/iter-1/imitate"]["status"] == "complete"
+    assert rows["smoke/iter-1/imitate"]["status"] == "corrupt"
+    assert rows["smoke/iter-1/imitate"]["problem"] == "unreadable folder (Permission denied)"
+    assert v_code == 1 and "4 artifacts checked, 2 corrupt" in v_out
+    assert "smoke/iter-1/imitate: manifest: unreadable folder (Permission denied)" in v_err
+    assert "smoke/iter-1/collect-rollouts: rollouts.h5: unreadable (Permission denied)" in v_err

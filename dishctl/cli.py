@@ -201,6 +201,9 @@ class RichProgress:
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
             console=err, transient=False,
+            # not a terminal (a log file, `| tee`): rich cannot redraw, and would print every bar
+            # once at the very end, after the results; the summaries say it all there
+            disable=not err.is_terminal,
         )
         self.tasks: dict[str, Any] = {}
 

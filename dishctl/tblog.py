@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Iterable
 
 INSTALL_HINT = "pip install 'dishctl[tensorboard]'"
 
@@ -71,6 +71,9 @@ def available() -> str | None:
         from torch.utils.tensorboard import SummaryWriter  # noqa: F401
     except ImportError:  # torch's wrapper needs the `tensorboard` package
         return "the tensorboard package is not installed"
+    except Exception as exc:  # noqa: BLE001  (a broken install, e.g. a protobuf it does not support)
+        first = (str(exc).strip().splitlines() or [""])[0][:120]
+        return f"torch.utils.tensorboard does not import: {type(exc).__name__}: {first}"
     return None
 
 
@@ -84,5 +87,3 @@ def open_scalar_log(log_dir: str | Path, step_key: str, groups: Iterable[tuple[s
     return ScalarLog(log_dir, step_key, groups, **kw), \
         f"TensorBoard scalars: {log_dir} (watch with `tensorboard --logdir {watch or log_dir}`)"
 
-
-ScalarFn = Callable[[dict[str, Any]], None]

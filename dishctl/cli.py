@@ -18,6 +18,7 @@ from typing import Any, Callable, Iterator, Optional
 import typer
 from rich import box
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -47,7 +48,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v",
 # Options shared by every stage command.
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default configs/humanoid.yaml).")
 RunOpt = typer.Option(None, "--run", help="Run name: artifacts go to <artifact_root>/<run>/iter-<l>/<stage>.")
-IterOpt = typer.Option(1, "--iter", min=1, help="DISH iteration l (1 = no internal model yet).")
+IterOpt = typer.Option(1, "--iter", help="DISH iteration l, 1 to 10 (1 = no internal model yet).")
 SeedOpt = typer.Option(None, "--seed", help="Override the config's seed.")
 SetOpt = typer.Option(None, "--set", help="Override any config field: --set ppo.batch_size=1024 (repeatable).")
 ForceOpt = typer.Option(False, "--force", help="Redo a finished artifact; needed to replace one of a frozen run (the old one is kept until `artifacts gc`).")
@@ -56,7 +57,7 @@ RootOpt = typer.Option(None, "--artifacts", help="Artifact root (default from co
 
 
 def _fail(exc: DishError) -> None:
-    err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=getattr(exc, "exit_code", 2))
 
 
@@ -74,13 +75,13 @@ def _guard(fn: Callable[[], Any]) -> Any:
         if _STATE["verbose"]:
             raise
         where = f"{exc.filename}: " if exc.filename else ""
-        err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(f'{where}{exc.strerror or exc}')}", highlight=False, soft_wrap=True)
         raise typer.Exit(code=2)
     except Exception as exc:  # noqa: BLE001  (a bug: one line for the user, the traceback with --verbose)
         if _STATE["verbose"]:
             raise
         first = (str(exc).strip().splitlines() or [""])[0][:300]
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {first} (rerun with --verbose for the traceback)",
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(first)} (rerun with --verbose for the traceback)",
                   highlight=False, soft_wrap=True)
         raise typer.Exit(code=1)
 
@@ -200,6 +201,9 @@ class RichProgress:
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
             console=err, transient=False,
+            # not a terminal (a log file, `| tee`): rich cannot redraw, and would print every bar
+            # once at the very end, after the results; the summaries say it all there
+            disable=not err.is_terminal,
         )
         self.tasks: dict[str, Any] = {}
 
@@ -209,6 +213,10 @@ class RichProgress:
     def __exit__(self, *a: Any) -> None:
         if self.tasks:
             self.bar.__exit__(*a)
+
+    def note(self, text: str) -> None:
+        """One line above the bars (a stage saying where its live logs go)."""
+        (self.bar.console if self.tasks else err).print(text, markup=False, highlight=False, soft_wrap=True)
 
     def __call__(self, done: float, total: float | None, description: str = "", **info: Any) -> None:
         desc = description or "working"
@@ -261,6 +269,9 @@ def _flatten(d: dict[str, Any], prefix: str = "", limit: int = 60) -> dict[str, 
 
 def _run_stage(command: str, module: str, config, run, iteration, seed, sets, force, device, root, **opts):
     def go():
+        from dishctl.config import check_iteration
+
+        check_iteration(iteration)
         cfg = load_run_config(config, run, seed, sets, device, root)
         _preflight(cfg, opts.get("video"))
         store = _store(cfg)
@@ -344,7 +355,7 @@ def pipeline(
     config: Optional[Path] = ConfigOpt, run: Optional[str] = RunOpt,
     seed: Optional[int] = SeedOpt, sets: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
     device: Optional[str] = DeviceOpt, root: Optional[Path] = RootOpt,
-    iterations: Optional[int] = typer.Option(None, "--iterations", "-L", min=1, help="L (default from config)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", "-L", help="L, 1 to 10 (default from config)."),
 ) -> None:
     """Run the L-iteration DISH loop (Algorithm 2) as the same stage calls, resuming finished stages."""
     def go():
@@ -559,7 +570,7 @@ def artifacts_verify(
             if problems:
                 bad += 1
                 for p in problems:
-                    err.print(f"[bold red]corrupt[/]: {aid}: {p}", highlight=False)
+                    err.print(f"[bold red]corrupt[/]: {escape(f'{aid}: {p}')}", highlight=False, soft_wrap=True)
             else:
                 out.print(f"[green]ok[/]: {aid}")
         out.print(f"{len(results)} artifacts checked, {bad} corrupt")

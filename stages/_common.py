@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from dishctl.config import RunConfig
 from dishctl.errors import ArtifactError, NotBuiltError
@@ -33,11 +34,36 @@ from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 
 ProgressFn = Callable[..., None]
 Opts = dict[str, Any]
+TB_DIR = "tb"  # TensorBoard events inside an artifact, beside its CSV log
 
 
 def no_progress(done: float, total: float | None, description: str = "", **info: Any) -> None:
     """The progress callback of a caller that shows none: `progress(done, total, description, **info)`."""
     return None
+
+
+def note(progress: Any, text: str) -> None:
+    """One line for the user now, through the progress callback's `note` if it has one (the CLI's
+    adapter prints it above its bars)."""
+    fn = getattr(progress, "note", None)
+    if callable(fn):
+        fn(text)
+
+
+@contextmanager
+def tensorboard_scalars(w: StageWriter, progress: Any, step_key: str, groups: list[tuple[str, tuple[str, ...]]],
+                        **kw: Any) -> Iterator[Callable[[dict[str, Any]], None] | None]:
+    """The row callback writing TensorBoard scalars into <artifact>/tb (None without the optional
+    extra), announced through `note` as the run starts; closed (flushed) before the artifact is hashed."""
+    from dishctl.tblog import open_scalar_log
+
+    log, line = open_scalar_log(w.dir / TB_DIR, step_key, groups, watch=w.store.root / w.key.run, **kw)
+    note(progress, line)
+    try:
+        yield log
+    finally:
+        if log is not None:
+            log.close()
 
 
 @dataclass(frozen=True)
@@ -137,7 +163,10 @@ class Stage:
     inputs: (cfg, iteration, opts) -> the artifacts it reads, iteration l-1's included.
     prepare: Ctx -> `Prepared`; default: {section: <section dump>} and the found inputs.
     body: (Ctx, writer) -> summary lines; writes the payload into `writer.dir`.
-    finished: (Ctx, artifact) -> whether an up-to-date artifact is complete (default: yes).
+    finished: (Ctx, artifact) -> whether an up-to-date artifact is complete (default: yes); one
+        that is not is handed to the body as `ctx.previous` to extend (imitate asked for more samples).
+    replace_reason: (Ctx, artifact) -> why such an unfinished artifact is replaced (the writer's
+        `replace_because`: a frozen run still refuses it without --force).
     reused: (Ctx, artifact) -> summary lines of a reused artifact.
     seed_name: (opts) -> the name its seed is derived from (`RunConfig.stage_seed`); None: `cfg.seed`.
     pipeline: (cfg, L) -> [(iteration, opts)] it runs as in `dishctl pipeline`; None: never.
@@ -152,6 +181,7 @@ class Stage:
     inputs: Callable[[RunConfig, int, Opts], list[Need]] = lambda cfg, l, o: []
     prepare: Callable[[Ctx], Prepared] = _default_prepare
     finished: Callable[[Ctx, Artifact], bool] = lambda ctx, art: True
+    replace_reason: Callable[[Ctx, Artifact], str] = lambda ctx, art: "it is extended"
     reused: Callable[[Ctx, Artifact], list[Any]] = lambda ctx, art: []
     options: tuple[Option, ...] = ()
     seed_name: Callable[[Opts], str] | None = None
@@ -223,13 +253,19 @@ def run_stage(stage: Stage, cfg: RunConfig, store: ArtifactStore, *, iteration: 
     """Run one declared stage: inputs -> identity -> reuse check -> writer -> body -> result."""
     ctx = make_ctx(stage, cfg, store, iteration, opts, force=force, progress=progress)
     prep = prepare(ctx)
-    done, why = (None, "--force") if force else status(ctx, prep)
-    if done is not None:
-        if stage.finished(ctx, done):
+    done, why = status(ctx, prep)
+    replace_because = None
+    if done is not None and not stage.finished(ctx, done):
+        # up to date but asked for more: extended from it (with --force too: force only allows the
+        # replacement), which a frozen run refuses without --force
+        ctx.previous = done
+        why = replace_because = stage.replace_reason(ctx, done)
+    elif done is not None:
+        if not force:
             return StageResult(done, up_to_date=True, summary={"lines": stage.reused(ctx, done)})
-        ctx.previous, why = done, "extending the finished artifact (its config asks for more)"
+        why = "--force"
     key = stage.key(cfg, iteration, ctx.opts)
-    with store.writer(key, prep.config, prep.inputs, seed=ctx.seed, force=force or done is not None) as w:
+    with store.writer(key, prep.config, prep.inputs, seed=ctx.seed, force=force, replace_because=replace_because) as w:
         lines = stage.body(ctx, w)
     assert w.artifact is not None
     return StageResult(w.artifact, summary={"lines": lines}, why=why)

@@ -26,8 +26,12 @@ from dishctl.config import RunConfig
 from dishctl.configio import override
 from dishctl.registry import DISH, MODELS
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage, tensorboard_scalars
 from stages._inputs import MODEL_FILE, ROLLOUTS_FILE
+
+# TensorBoard tags of curve.csv's columns, at step = epoch: train/<x> and held/<x> for train_<x> / held_<x>
+TB_GROUPS = [("train", ("train_",)), ("held", ("held_",)), ("perf", ("windows_per_s", "epoch_s", "skipped_batches")),
+             ("schedule", ("lr",))]
 
 
 def _model(opts: Opts) -> str:
@@ -69,7 +73,9 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     if len(held) == 0:
         held = train
     init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
-    res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init)
+    with tensorboard_scalars(w, ctx.progress, "epoch", TB_GROUPS, strip_prefix=True) as scalars:
+        res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init,
+                  scalars=scalars)
     res.model.save(w.dir / MODEL_FILE)
     write_curve_csv(res.curve, w.dir / "curve.csv")
     plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")

@@ -19,8 +19,18 @@ from dishctl.configio import override
 from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage, tensorboard_scalars
 from stages._inputs import CHECKPOINT_FILE, load_internal_model, model_file
+
+
+def _tb_groups() -> list[tuple[str, tuple[str, ...]]]:
+    """TensorBoard tags of train_log.csv's columns, at step = samples: losses/, perf/, eval/,
+    schedule/, and charts/ for the rest (returns, episode lengths, falls, reward per step)."""
+    from dishctl.rl.train import TIMING_COLUMNS
+
+    return [("losses", ("actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std",
+                        "value_mean", "target_mean")),
+            ("perf", TIMING_COLUMNS), ("eval", ("eval_",)), ("schedule", ("exp_", "actor_lr", "actor_trained"))]
 
 
 def _init(cfg: RunConfig, iteration: int, opts: Opts) -> str | None:
@@ -71,6 +81,13 @@ def _finished(ctx: Ctx, art: Artifact) -> bool:
     return int(art.metrics.get("samples", 0)) >= ctx.state["imitate"].total_samples
 
 
+def _replace_reason(ctx: Ctx, art: Artifact) -> str:
+    have, want = int(art.metrics.get("samples", 0)), ctx.state["imitate"].total_samples
+    if ctx.opts["resume"] is not False:
+        return f"it is extended from {have} to {want} samples"
+    return f"it is trained again from scratch for {want} samples (--no-resume)"
+
+
 def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     from dishctl.rl.train import train
 
@@ -79,11 +96,13 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     resume = ctx.opts["resume"] is not False
     if ctx.previous is not None and resume and not (w.dir / CHECKPOINT_FILE).is_file():
         for name in ctx.previous.manifest.get("files", {}):  # extend the finished run from its last checkpoint
+            (w.dir / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ctx.previous.path / name, w.dir / name)
     init_art = ctx.found.get("init")
     init = str(init_art.file(CHECKPOINT_FILE)) if init_art is not None else _init(ctx.cfg, ctx.iteration, ctx.opts)
-    res = train(ic, w.dir, init=init, resume=resume, progress=ctx.progress, env_config=ctx.cfg.env,
-                command_planner=planner)
+    with tensorboard_scalars(w, ctx.progress, "samples", _tb_groups()) as scalars:
+        res = train(ic, w.dir, init=init, resume=resume, progress=ctx.progress, env_config=ctx.cfg.env,
+                    command_planner=planner, scalars=scalars)
     row = res.last_row
     w.metrics.update(
         iterations=res.iteration, samples=res.samples, wall_s=round(res.wall_s, 1), worker_restarts=res.restarts,
@@ -106,7 +125,7 @@ STAGE = Stage(
     name="imitate", section="imitate",
     summary="Train the command-conditioned low-level policy pi(a|s,h) with multi-task PPO (paper Sec. 3.3).",
     key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "imitate"),
-    inputs=_inputs, prepare=_prepare, body=_body, finished=_finished,
+    inputs=_inputs, prepare=_prepare, body=_body, finished=_finished, replace_reason=_replace_reason,
     options=(
         Option("init", "--init", help="Warm start: deepmimic:<name> or an imitate artifact id."),
         Option("resume", "--resume", True, "Continue an interrupted run from its last checkpoint.", bool, "--no-resume"),

@@ -427,10 +427,16 @@ class ArtifactStore:
                 break
             except BlockingIOError:
                 if time.monotonic() >= deadline:
-                    try:
-                        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
-                    except OSError:
-                        holder = "unknown"
+                    holder = ""
+                    for _ in range(40):  # the holder writes its pid just after taking the lock: give it 2 s
+                        try:
+                            holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
+                        except OSError:
+                            break
+                        if holder:
+                            break
+                        time.sleep(0.05)
+                    holder = holder or "unknown"
                     os.close(fd)
                     waited = f" (waited {self.lock_wait_s:.0f} s)" if self.lock_wait_s > 0 else ""
                     raise ArtifactError(

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.command_switching import _env_for
+from benchmarks.command_switching import _env_for, _yaw_rate
 
 
 def circle_fit(xy: np.ndarray) -> float:
@@ -54,10 +54,10 @@ def episode(env, act, h: float, seconds: float, seed: int, phase: float, settle_
     w = int(round(1.0 / env.dt))  # 1 s moving average of the path: the gait's lateral sway removed
     kern = np.ones(w) / w
     S = np.stack([np.convolve(P[:, i], kern, mode="valid") for i in (0, 1)], axis=1)
-    t = np.arange(len(P)) * env.dt
-    yaw = float(np.polyfit(t, np.unwrap(P[:, 2]), 1)[0])
+    yaw_dps = _yaw_rate(P, env.dt)  # slope of the unwrapped heading, as command_switching.py measures it
+    yaw = math.radians(yaw_dps)
     speed = float(np.sum(np.hypot(*np.diff(S, axis=0).T)) / ((len(S) - 1) * env.dt))
-    return {"h": h, "fell": fell, "seconds": (len(poses) - 1) * env.dt, "yaw_dps": math.degrees(yaw), "speed": speed,
+    return {"h": h, "fell": fell, "seconds": (len(poses) - 1) * env.dt, "yaw_dps": yaw_dps, "speed": speed,
             "r_ratio": speed / abs(yaw) if abs(yaw) > 1e-6 else math.inf, "r_circle": circle_fit(S)}
 
 
@@ -72,12 +72,12 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from dishctl.rl.evaluate import load_act
+    from dishctl.rl.checkpoint import load_policy
 
     path = Path(args.policy)
     ckpt = path / "latest.pt" if path.is_dir() else path
     env, _ = _env_for(str(ckpt))
-    act = load_act(path)
+    act = load_policy(str(ckpt)).act
     rng = np.random.default_rng(args.seed)
     rows = [episode(env, act, h, args.seconds, args.seed + e, float(rng.uniform()))
             for h in args.commands for e in range(args.episodes)]

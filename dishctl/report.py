@@ -208,9 +208,10 @@ class Report:
         c2: dict[tuple[str, int, str], tuple[dict, Artifact]] = {}
         for a in arts:
             it_a = a.manifest.get("iteration", 1)
-            for r in _read_json(a, "metrics.json").get("comp1", []):
+            metrics = _read_json(a, "metrics.json")  # read once for both tables
+            for r in metrics.get("comp1", []):
                 c1[(r["model"], int(r.get("iteration", it_a)))] = (r, a)
-            for r in _read_json(a, "metrics.json").get("comp2", []):
+            for r in metrics.get("comp2", []):
                 c2[(r["model"], int(r.get("iteration", it_a)), r["task"])] = (r, a)
         order = sorted(c1, key=lambda k: (list(MODEL_NAMES).index(k[0]) if k[0] in MODEL_NAMES else 9, k[1]))
         rows = []
@@ -384,15 +385,4 @@ def write_report(store: ArtifactStore, run: str, out: Path | None = None) -> Pat
     return dest / "report.md"
 
 
-def comp1_by_label(store: ArtifactStore, run: str) -> dict[str, dict]:
-    """Comp1 rows keyed by label (DISH, DISH+, ...): for scripts and tests."""
-    rep = Report(store, run)
-    out: dict[str, dict] = {}
-    for a in rep.of_stage("evaluate"):
-        it_a = a.manifest.get("iteration", 1)
-        for r in _read_json(a, "metrics.json").get("comp1", []):
-            out[model_label(r["model"], int(r.get("iteration", it_a)))] = r
-    return out
-
-
-__all__ = ["Report", "write_report", "model_label", "made_by", "comp1_by_label"]
+__all__ = ["Report", "write_report", "model_label", "made_by"]

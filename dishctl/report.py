@@ -31,7 +31,7 @@ from dishctl.errors import ArtifactError, ConfigError
 from dishctl.planning.evaluate import PAPER_COMP1, PAPER_COMP2
 from dishctl.registry import DISH, MODELS
 from dishctl.registry import TASKS as TASK_NAMES
-from dishctl.store import _MAKES, Artifact, ArtifactStore, git_commit
+from dishctl.store import Artifact, ArtifactStore, git_commit, make_command
 
 TASKS = tuple(TASK_NAMES.names())
 # The clips' own yaw rates (deg/s, left turn positive), measured from the reference motion.
@@ -80,11 +80,8 @@ def made_by(art: Artifact) -> tuple[str, bool]:
                 return line[len("- made by:"):].strip(), True
     m = art.manifest
     variant = m.get("variant") or ""
-    tmpl = _MAKES.get(m.get("stage", ""), "")
-    if not tmpl:
-        return "?", False
-    return tmpl.format(run=m.get("run"), it=m.get("iteration"), variant=variant,
-                       variant0=variant.split("-")[0]), False
+    cmd = make_command(m.get("stage", ""), str(m.get("run")), m.get("iteration"), variant)
+    return (cmd, False) if cmd else ("?", False)
 
 
 class Report:

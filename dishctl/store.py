@@ -60,14 +60,23 @@ _LOCKS = ".locks"         # <root>/.locks/<run>+iter-<l>+<name>.lock: flock held
 FROZEN = "FROZEN"         # <run>/FROZEN: the run's finished artifacts are never replaced without --force
 _REQUIRED = ("schema_version", "id", "stage", "config", "config_hash", "inputs", "files")
 
-# How each stage's artifact is made, for the remedy of a missing-artifact error.
-_MAKES = {
-    "imitate": "dishctl imitate --run {run} --iter {it}",
-    "collect-rollouts": "dishctl collect-rollouts --run {run} --iter {it}",
-    "fit-latent": "dishctl fit-latent --run {run} --iter {it} --model {variant}",
-    "evaluate": "dishctl evaluate --run {run} --iter {it}",
-    "navigate": "dishctl navigate --run {run} --iter {it} --map {variant0}",
-}
+# How each stage's artifact is made, for the remedy of a missing-artifact error and the report's
+# lineage: filled by the stage declarations (`stages._common.Stage`), {variant} standing for the
+# first word of the artifact's variant (its default where the id has none).
+MAKE_COMMANDS: dict[str, tuple[str, str]] = {}
+
+
+def register_make_command(stage: str, template: str, default_variant: str = "") -> None:
+    """Record the command that makes `stage`'s artifacts ({run}, {it}, {variant} filled in)."""
+    MAKE_COMMANDS[stage] = (template, default_variant)
+
+
+def make_command(stage: str, run: str, iteration: Any, variant: str | None) -> str | None:
+    """The command that makes the artifact (stage, run, iteration, variant), or None if unknown."""
+    if stage not in MAKE_COMMANDS:
+        return None
+    template, default = MAKE_COMMANDS[stage]
+    return template.format(run=run, it=iteration, variant=(variant or default).split("-")[0])
 
 
 @dataclass(frozen=True)
@@ -552,14 +561,14 @@ class ArtifactStore:
                          and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
         except OSError:  # another run's folder is unreadable: no hint from there
             elsewhere = []
-        stage = key.stage if key else next((s for s in sorted(_MAKES, key=len, reverse=True)
+        stage = key.stage if key else next((s for s in sorted(MAKE_COMMANDS, key=len, reverse=True)
                                             if name == s or name.startswith(s + "-")), None)
         hints = []
-        if stage in _MAKES:
+        if stage is not None:
             variant = key.variant if key else name[len(stage) + 1:] or ""
-            cmd = _MAKES[stage].format(run=run, it=it[5:], variant=variant or DISH,
-                                       variant0=(variant or "bugtrap").split("-")[0])
-            hints.append(f"make it with `{cmd}`")
+            cmd = make_command(stage, run, it[5:], variant)
+            if cmd:
+                hints.append(f"make it with `{cmd}`")
         if elsewhere:
             hints.append("or use " + ", ".join(f"--run {r}" for r in elsewhere) + " (has it)")
         if not (self.root / run).is_dir():

@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterator
 
 from dishctl.config import RunConfig
 from dishctl.errors import ArtifactError, NotBuiltError
-from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
+from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter, register_make_command
 
 ProgressFn = Callable[..., None]
 Opts = dict[str, Any]
@@ -171,6 +171,8 @@ class Stage:
     seed_name: (opts) -> the name its seed is derived from (`RunConfig.stage_seed`); None: `cfg.seed`.
     pipeline: (cfg, L) -> [(iteration, opts)] it runs as in `dishctl pipeline`; None: never.
     label: (opts) -> words after the name in the pipeline's step label ('dish' of 'fit-latent dish').
+    variant_option: (flag, default) of the option that names the artifact's variant, for the command
+        that makes it (store.make_command: a missing input's remedy, the report's lineage).
     """
 
     name: str
@@ -187,7 +189,13 @@ class Stage:
     seed_name: Callable[[Opts], str] | None = None
     pipeline: Callable[[RunConfig, int], list[tuple[int, Opts]]] | None = every_iteration
     label: Callable[[Opts], str] = lambda opts: " ".join(str(v) for v in opts.values() if v is not None)
+    variant_option: tuple[str, str] | None = None  # (flag, default) naming the artifact's variant: ('--model', 'dish')
     module: str = ""  # the module that declared it (set by `all_stages`)
+
+    def __post_init__(self) -> None:
+        flag = f" {self.variant_option[0]} {{variant}}" if self.variant_option else ""
+        register_make_command(self.name, f"dishctl {self.name} --run {{run}} --iter {{it}}{flag}",
+                              self.variant_option[1] if self.variant_option else "")
 
     def opts(self, given: Opts) -> Opts:
         """The stage's options: its declared defaults of None overlaid with what was given."""

@@ -2,7 +2,9 @@
 rollouts of an iteration (paper Sec. 3.2, App. "Training internal models").
 
 Reads: <run>/iter-<l>/collect-rollouts (or the artifact given by --rollouts) and, at l >= 2 with
-`fit_latent.warm_start` (the default), <run>/iter-<l-1>/fit-latent-<model> to start from.
+`fit_latent.warm_start` (the default), <run>/iter-<l-1>/fit-latent-<model> to start from; `--init
+<artifact id>` names the model to start from instead, at any iteration (e.g. refitting a model under a
+changed objective, `fit_latent.apiae.noise_dt` or `K`).
 Writes: <run>/iter-<l>/fit-latent-<model>/ with model.pt (tensor-only, `dishctl.latent.io`),
 train_state.pt (resumable optimiser state), curve.csv / curve.png, latent.png (held-out latent
 trajectories coloured by h, two views), rollouts.png and MODEL_CARD.md (what the model is, what it
@@ -41,7 +43,9 @@ def _model(opts: Opts) -> str:
 def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
     model = _model(opts)
     needs = [Need("rollouts", opts["rollouts"] or ArtifactKey(cfg.run, iteration, "collect-rollouts"), "collect-rollouts")]
-    if cfg.fit_latent.warm_start and iteration >= 2:
+    if opts.get("init"):
+        needs.append(Need("warm_start", opts["init"], "fit-latent"))
+    elif cfg.fit_latent.warm_start and iteration >= 2:
         needs.append(Need("warm_start", ArtifactKey(cfg.run, iteration - 1, "fit-latent", model), "fit-latent",
                           remedy=f"the warm start of iteration {iteration} needs it (fit it first, or "
                                  "--set fit_latent.warm_start=false)"))
@@ -116,12 +120,16 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
 
 STAGE = Stage(
     name="fit-latent", section="fit_latent",
+    variant_option=("--model", DISH),
     summary="Fit the internal model (APIAE latent SDE, or an ablation baseline) on collected rollouts.",
     key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "fit-latent", _model(o)),
     inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: f"fit-latent-{_model(o)}",
     options=(
         Option("model", "--model", DISH, "Internal model: " + MODELS.help() + "."),
         Option("rollouts", "--rollouts", help="collect-rollouts artifact id (default: this iteration's)."),
+        Option("init", "--init", help="fit-latent artifact id to warm-start from, at any iteration (default: "
+               "iteration l-1's model at l >= 2 with fit_latent.warm_start, else a fresh initialisation); "
+               "its weights and feature normalisation are the start, the config's objective is what is fitted."),
     ),
     pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.models],
 )

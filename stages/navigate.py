@@ -102,6 +102,7 @@ def _copy_video(res: StageResult, video: str | Path | None) -> StageResult:
 
 STAGE = Stage(
     name="navigate", section="navigate",
+    variant_option=("--map", "bugtrap"),
     summary="Navigate a map (bug trap, clutter) by planning commands in latent space; no retraining.",
     key=_key, inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: "navigate",
     options=(

@@ -74,3 +74,18 @@ def test_warm_start_begins_from_the_given_model(data):
     assert held_objective("dish", warm.curve[0]) < held_objective("dish", cold.curve[0]) - 10.0
     with pytest.raises(DataError, match="warm start from a 'dish' model"):
         fit(train, held, _cfg("shs", epochs=1), model=first.model)
+
+
+def test_a_warm_start_keeps_the_weights_but_fits_under_this_configs_objective(data):
+    """`fit-latent --init`: refitting a model with another noise scale starts from its weights but
+    the fitted model (and its objective) is the new config's."""
+    train, held = data
+    first = fit(train, held, _cfg(epochs=2))
+    assert first.model.noise_dt == pytest.approx(0.1)
+    cfg = _cfg(epochs=1, apiae=APIAEConfig(K=6, L=8, R=2, noise_dt=1.0))
+    warm = fit(train, held, cfg.model_copy(update={"lr": 1e-12}), model=first.model)
+    assert warm.model.noise_dt == 1.0 and warm.model.cfg.noise_dt == 1.0
+    for (k, a), b in zip(first.model.state_dict().items(), warm.model.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6), k  # lr ~ 0: the weights are the given model's
+    with pytest.raises(DataError, match="architecture differs"):
+        fit(train, held, _cfg(epochs=1, apiae=APIAEConfig(K=6, L=8, R=2, gen_hidden=64)), model=first.model)

@@ -78,3 +78,19 @@ def test_a_declared_stage_is_a_command_and_a_pipeline_step(toy_stage, tmp_path):
         assert labels.index(f"toy-count (iter {l})") > labels.index(f"collect-rollouts (iter {l})")
     plan = runner.invoke(toy_stage, ["pipeline", *root, "--dry-run", "-L", "2"])
     assert plan.exit_code == 0 and "toy-count (iter 2)" in plan.output, plan.output
+
+
+def test_a_missing_input_names_the_command_its_declaration_gives(tmp_path):
+    """The remedy of a missing artifact is built from the stage declarations (no hand-kept table):
+    the variant of fit-latent / navigate is its declared option."""
+    from dishctl.errors import ArtifactError
+    from dishctl.store import ArtifactStore
+    from stages._common import all_stages
+
+    all_stages()
+    store = ArtifactStore(tmp_path)
+    for aid, cmd in [("r/iter-2/fit-latent-shs", "dishctl fit-latent --run r --iter 2 --model shs"),
+                     ("r/iter-1/navigate-cluttered-particle-dish", "dishctl navigate --run r --iter 1 --map cluttered"),
+                     ("r/iter-1/collect-rollouts", "dishctl collect-rollouts --run r --iter 1")]:
+        with pytest.raises(ArtifactError, match=f"make it with `{cmd}`"):
+            store.get(aid)

@@ -304,7 +304,14 @@ def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel 
                         f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
     if model.kind != cfg.model:
         raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
-    return model
+    # The weights are the start; the hyper-parameters (e.g. apiae.noise_dt, K) are this fit's config.
+    fresh = make_model(cfg, model.meta)
+    try:
+        fresh.load_state_dict(model.state_dict())
+    except RuntimeError as e:
+        raise DataError(f"warm start: the model's architecture differs from this fit's config "
+                        f"({str(e).splitlines()[0]})") from None
+    return fresh
 
 
 def _resume(ckpt: Path | None, model: InternalModel, opt: torch.optim.Optimizer, gen: torch.Generator,

@@ -176,8 +176,8 @@ class Report:
             return lines + ["No `fit-latent` artifact in this run.", ""]
         rows, figs = [], []
         for a in arts:
-            m, it = a.metrics, a.manifest.get("iteration")
-            model = m.get("model") or a.manifest.get("variant")
+            m, it = a.metrics, a.manifest.get("iteration", 1)  # the store writes it; 1 as elsewhere in the report
+            model = str(m.get("model") or a.manifest.get("variant"))  # str: as the table would print it
             rows.append([self.use(a), model_label(model, it), m.get("epochs", "–"), m.get("stopped", "–"),
                          _f(m.get("held_recon_rms")), _f(m.get("root_err_1s")), _f(m.get("root_err_5s")),
                          _f(m.get("held_elbo"), 1), _f(m.get("held_elbo_first_pass"), 1),

@@ -50,7 +50,6 @@ from pydantic import BaseModel
 from dishctl import __version__
 from dishctl.configio import canonical_json, config_hash
 from dishctl.errors import ArtifactError, DataError, DishError, SchemaError
-from dishctl.registry import DISH
 
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1

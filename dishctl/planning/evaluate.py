@@ -51,15 +51,17 @@ PAPER_COMP1: dict[tuple[str, int], dict[str, float | None]] = {
     (SHS, 1): {"recon": 0.1393, "ref_true": 0.2226, "plan_ref": 0.1579, "plan_true": 0.2231},
     (ZAZ, 1): {"recon": 2.3351, "ref_true": None, "plan_ref": 0.2589, "plan_true": None},
 }
+_PaperRow = tuple[float | None, float | None, float | None]  # ref_true, plan_ref, plan_true
+_PAPER_COMP2_BY_TASK: dict[tuple[str, int], dict[str, _PaperRow]] = {
+    (DISH, 1): {"left": (0.1290, 0.1364, 0.0743), "straight": (0.2073, 0.1705, 0.1073), "right": (0.1550, 0.1661, 0.0974)},
+    (DISH, 2): {"left": (0.1466, 0.1704, 0.1223), "straight": (0.1177, 0.1075, 0.1177), "right": (0.1711, 0.1747, 0.0988)},
+    (SAS, 1): {"left": (None, 0.2474, None), "straight": (None, 0.0660, None), "right": (None, 0.2178, None)},
+    (SHS, 1): {"left": (0.2525, 0.2036, 0.3167), "straight": (0.1385, 0.0561, 0.1280), "right": (0.2767, 0.2140, 0.2247)},
+    (ZAZ, 1): {"left": (None, 0.2731, None), "straight": (None, 0.1994, None), "right": (None, 0.3044, None)},
+}
 PAPER_COMP2: dict[tuple[str, int, str], dict[str, float | None]] = {
     (m, it, task): dict(zip(("ref_true", "plan_ref", "plan_true"), v))
-    for (m, it), per_task in {
-        (DISH, 1): {"left": (0.1290, 0.1364, 0.0743), "straight": (0.2073, 0.1705, 0.1073), "right": (0.1550, 0.1661, 0.0974)},
-        (DISH, 2): {"left": (0.1466, 0.1704, 0.1223), "straight": (0.1177, 0.1075, 0.1177), "right": (0.1711, 0.1747, 0.0988)},
-        (SAS, 1): {"left": (None, 0.2474, None), "straight": (None, 0.0660, None), "right": (None, 0.2178, None)},
-        (SHS, 1): {"left": (0.2525, 0.2036, 0.3167), "straight": (0.1385, 0.0561, 0.1280), "right": (0.2767, 0.2140, 0.2247)},
-        (ZAZ, 1): {"left": (None, 0.2731, None), "straight": (None, 0.1994, None), "right": (None, 0.3044, None)},
-    }.items()
+    for (m, it), per_task in _PAPER_COMP2_BY_TASK.items()
     for task, v in per_task.items()
 }
 
@@ -238,6 +240,7 @@ def run_following_episode(
 
 def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig,
                     iteration: int = 1) -> EpisodeMetrics:
+    assert res.reference is not None, "episode_metrics needs a trajectory-following episode (with a reference)"
     err = path_errors(res, res.reference, ref_dt, model.dt)
     # feature_u holds what the model searched (h, or the action for sas'/zaz') at each model step
     rec = reconstruction_rms(model, res.features, res.feature_u, window=cfg.recon_window, generator=torch.Generator().manual_seed(seed))
@@ -375,7 +378,7 @@ def humanoid_following(
     ref_dt = 0.1
     ref_len = cfg.episode_s + cfg.planner.horizon * ref_dt + 1.0
 
-    def make_plant(name: str, task: str, seed: int):
+    def make_plant(name: str | tuple[str, int], task: str, seed: int) -> tuple[Plant, np.ndarray, float]:
         phase = float(np.random.default_rng(seed).random())
         obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=task_index(task), phase=phase)
         ref = reference_path(env, ref_len, ref_dt)

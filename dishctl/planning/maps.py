@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Literal, Union
 
 import numpy as np
 import torch
@@ -47,6 +47,8 @@ class _ObstacleBase(StrictModel):
     signed distances), its static pybullet bodies, and its drawing on a top-down plot."""
 
     height: float = Field(1.0, gt=0, description="Height [m] (scene only).")
+    if TYPE_CHECKING:  # every subclass declares its `type` discriminator (a Literal field); not a field here
+        type: str
 
     def boxes(self) -> list[PlanarBox]:
         return []

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -103,7 +104,8 @@ class ParticlePlanner:
         a_mean, a_std = getattr(model, "a_mean", None), getattr(model, "a_std", None)
         if model.control == "a" and isinstance(a_std, torch.Tensor) and a_std.numel() == self.n_u:
             self._u_scale = self.cfg.noise_scale * a_std.detach().float().to(self.device)
-            self._u_center = a_mean.detach().float().to(self.device)
+            # an action-searching model with the action std has its mean too (latent baselines' buffers)
+            self._u_center = cast(torch.Tensor, a_mean).detach().float().to(self.device)
         else:
             self._u_scale = torch.full((self.n_u,), self.cfg.noise_scale, device=self.device)
             self._u_center = torch.zeros(self.n_u, device=self.device)
@@ -136,11 +138,12 @@ class ParticlePlanner:
             raise ValueError(f"nominal controls must be ({K}, {self.n_u}), got {tuple(u_nom.shape)}")
         x_hist = torch.as_tensor(np.asarray(x_hist, dtype=np.float32) if not isinstance(x_hist, torch.Tensor) else x_hist, device=self.device)
         hold = hold_steps or cfg.hold_steps or 1
-        out = None
+        out: Plan | None = None
         for _ in range(cfg.iterations):
             z0 = self._initial_particles(x_hist, h_hist)
             out = self._one_pass(z0, pose, reward, u_nom, hold)
             u_nom = torch.as_tensor(out.u, device=self.device)
+        assert out is not None  # PlannerConfig.iterations > 0
         return out
 
     def _initial_particles(self, x_hist, h_hist) -> torch.Tensor:
@@ -172,7 +175,7 @@ class ParticlePlanner:
         ret = torch.zeros(N, device=dev)  # sum_k r_k per particle history
         ess_min, n_res = 1.0, 0
         clamp = cfg.u_bound is not None and model.control == "h"
-        lo, hi = (-cfg.u_bound, cfg.u_bound) if clamp else (None, None)
+        lo, hi = (-cfg.u_bound, cfg.u_bound) if clamp and cfg.u_bound is not None else (None, None)
         u_rows = u_nom.unbind(0)  # K views of (n_u,)
         draw_model_noise = bool(cfg.model_noise and model.n_noise)
 
@@ -222,8 +225,9 @@ class ParticlePlanner:
         j = torch.arange(N, device=dev)
         J = [j] * K
         for k in range(K - 2, -1, -1):
-            if ancestors[k] is not None:
-                j = ancestors[k][j]
+            a_k = ancestors[k]
+            if a_k is not None:
+                j = a_k[j]
             J[k] = j
         Jt = torch.stack(J, 1)  # (N, K)
         U = torch.stack(us, 1).gather(0, Jt.unsqueeze(2).expand(N, K, self.n_u))  # (N, K, n_u)
@@ -262,15 +266,15 @@ def folded_root_motion(model: InternalModel):
     structure (`gen.l1`, `gen.l2`, `rm_index`, `rm_sign`, `x_mean`, `x_std`) the map is built
     here once and the same operations run per step, so the values are the model's own
     (checked on the first call; any other model keeps its own `root_motion`)."""
-    gen = getattr(model, "gen", None)
+    gen: Any = getattr(model, "gen", None)  # the decoder module, whatever its class (checked below)
     names = ("rm_index", "rm_sign", "x_mean", "x_std")
     if not (hasattr(gen, "l1") and hasattr(gen, "l2") and all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
         return model.root_motion
-    idx = model.rm_index
-    scale = model.x_std[idx] * model.rm_sign  # (3,)
+    idx, rm_sign, x_mean, x_std = (cast(torch.Tensor, getattr(model, n)) for n in names)  # Tensors: checked above
+    scale = x_std[idx] * rm_sign  # (3,)
     W1, b1 = gen.l1.weight, gen.l1.bias[:, None]
     w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
-    b2 = (gen.l2.bias[idx] * scale + model.x_mean[idx] * model.rm_sign)[:, None]  # (3, 1)
+    b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
 
     def root_motion(z: torch.Tensor) -> torch.Tensor:  # (N, n_z) -> (N, 3)
         hid = torch.addmm(b1, W1, z.t()).tanh()  # (128, N)

@@ -92,6 +92,7 @@ class HumanoidPlant:
     def step(self, u) -> dict:
         u = np.asarray(u, dtype=np.float32).reshape(-1)
         if self.control == "h":
+            assert self.policy is not None  # __init__ requires a policy for control 'h'
             self.env.set_command(u)
             a = self.policy(self.obs, u)
         else:

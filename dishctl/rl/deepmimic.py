@@ -166,6 +166,12 @@ class DeepMimicActor(nn.Module):
     parameters the environment's `step` takes). `forward_norm` gives the normalised mean action.
     """
 
+    # Normaliser buffers, registered in __init__.
+    s_mean: torch.Tensor
+    s_std: torch.Tensor
+    a_mean: torch.Tensor
+    a_std: torch.Tensor
+
     def __init__(self) -> None:
         super().__init__()
         self.mlp = _mlp(N_S, N_A)
@@ -199,6 +205,12 @@ class DeepMimicActor(nn.Module):
 
 class DeepMimicCritic(nn.Module):
     """DeepMimic's critic: V(s) = val_std * MLP((s - s_mean) / s_std) + val_mean, (B, 197) -> (B,)."""
+
+    # Normaliser buffers, registered in __init__.
+    s_mean: torch.Tensor
+    s_std: torch.Tensor
+    val_mean: torch.Tensor
+    val_std: torch.Tensor
 
     def __init__(self) -> None:
         super().__init__()

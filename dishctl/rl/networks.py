@@ -9,6 +9,7 @@ Normalisers follow DeepMimic's `Normalizer`: x_norm = clip((x - mean) / std), st
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import torch
@@ -18,6 +19,12 @@ from torch import nn
 class Normalizer(nn.Module):
     """Running mean/std normaliser (DeepMimic `Normalizer`): accumulates sums of x and x^2 and
     merges them into mean / mean-of-squares weighted by counts; std = max(sqrt(var), eps)."""
+
+    # Buffers (float64), registered in __init__; declared so they type as Tensor, not Tensor | Module.
+    mean: torch.Tensor
+    mean_sq: torch.Tensor
+    std: torch.Tensor
+    count: torch.Tensor
 
     def __init__(self, size: int, eps: float = 0.02, clip: float = math.inf):
         super().__init__()
@@ -92,7 +99,7 @@ class Actor(nn.Module):
         super().__init__()
         self.n_s, self.n_h, self.n_a = n_s, n_h, n_a
         full = _mlp([n_s + n_h, *hidden, n_a], init_output_scale)
-        first: nn.Linear = full[0]
+        first = cast(nn.Linear, full[0])
         self.l0 = nn.Linear(n_s, hidden[0])
         with torch.no_grad():
             self.l0.weight.copy_(first.weight[:, :n_s])
@@ -103,7 +110,7 @@ class Actor(nn.Module):
     def forward(self, s_norm: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         return self.trunk(self.l0(s_norm) + h @ self.w_h.T)
 
-    def weight_params(self) -> list[nn.Parameter]:
+    def weight_params(self) -> list[torch.Tensor]:
         """Weights (no biases) that weight decay applies to, as in DeepMimic."""
         return [self.l0.weight, self.w_h] + [m.weight for m in self.trunk if isinstance(m, nn.Linear)]
 
@@ -123,8 +130,8 @@ class Critics(nn.Module):
         self.n_tasks = n_tasks
         self.nets = nn.ModuleList([_mlp([n_s, *hidden, 1], None) for _ in range(n_tasks)])
 
-    def weight_params(self) -> list[nn.Parameter]:
-        return [m.weight for net in self.nets for m in net if isinstance(m, nn.Linear)]
+    def weight_params(self) -> list[torch.Tensor]:
+        return [m.weight for net in self.nets for m in cast(nn.Sequential, net) if isinstance(m, nn.Linear)]
 
     def forward(self, s_norm: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         out = s_norm.new_zeros(s_norm.shape[0])

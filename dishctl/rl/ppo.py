@@ -308,6 +308,8 @@ class PPOLearner:
 
     def _adapt_actor_lr(self, kl: float) -> None:
         target = self.cfg.desired_kl
+        if target is None:  # fixed step (only called with desired_kl set: mu_old is None otherwise)
+            return
         lo, hi = self.cfg.actor_lr_bounds
         lr = self.actor_lr
         if kl > 2.0 * target:

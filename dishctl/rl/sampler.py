@@ -37,7 +37,7 @@ import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence, cast
 
 import numpy as np
 
@@ -234,8 +234,8 @@ class RolloutWorker:
             cmd.reset_timer()
         for k in range(T):
             tp = time.perf_counter()
-            for e in np.flatnonzero(self.ep_len >= self.next_switch):
-                self._switch(int(e))
+            for e_due in np.flatnonzero(self.ep_len >= self.next_switch):
+                self._switch(int(e_due))
             S = np.stack(self.obs)  # (E, n_s)
             x = (S - s_mean) / s_std
             if math.isfinite(s_clip):
@@ -334,7 +334,7 @@ class InlineSampler(Sampler):
         for w in self.workers:
             w.reseed(key)
 
-    def sample(self, params, n_steps):
+    def sample(self, params: dict[str, Any], n_steps: int) -> list[Segment]:
         return [w.sample(params, n_steps) for w in self.workers]
 
     def close(self) -> None:
@@ -497,7 +497,7 @@ class LocalSampler(Sampler):
             except _Dead as exc:
                 self._replace(i, str(exc))  # the replacement is reseeded with `key`
 
-    def sample(self, params, n_steps):
+    def sample(self, params: dict[str, Any], n_steps: int) -> list[Segment]:
         n = len(self.args)
         out: list[Segment | None] = [None] * n
         resend = [False] * n
@@ -517,7 +517,7 @@ class LocalSampler(Sampler):
                     # the dead worker's partial segment never arrives; its replacement re-samples all of it
                     self._replace(i, str(exc) or type(exc).__name__)
                     resend[i] = True
-        return out  # type: ignore[return-value]
+        return cast("list[Segment]", out)  # the loop above filled every slot
 
     def close(self) -> None:
         for c in self.conns:
@@ -602,7 +602,7 @@ class RaySampler(Sampler):
             except (self.ray.exceptions.RayActorError, self.ray.exceptions.GetTimeoutError) as exc:
                 self._replace(i, type(exc).__name__)
 
-    def sample(self, params, n_steps):
+    def sample(self, params: dict[str, Any], n_steps: int) -> list[Segment]:
         ref = self.ray.put(params)  # one broadcast of the weights per iteration
         futs = [a.sample.remote(ref, n_steps) for a in self.actors]
         out: list[Segment] = []
@@ -628,7 +628,7 @@ class RaySampler(Sampler):
 def make_sampler(backend: str, env_spec: EnvSpec, n_workers: int, envs_per_worker: int, seed: int,
                  command_weights: list[float], tasks: list[int], ray_address: str | None = None,
                  timeout_s: float = 600.0, max_restarts: int = 20,
-                 switch_every_s: tuple[float, float] | None = None, commander: Any = None) -> Sampler:
+                 switch_every_s: Sequence[float] | None = None, commander: Any = None) -> Sampler:
     """Build the sampler of `backend` ('inline' | 'local' | 'ray') with `n_workers` workers;
     `commander` (a CommandPlannerSpec): every worker plans h with it (iteration l >= 2)."""
     sw = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))

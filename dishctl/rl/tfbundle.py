@@ -216,11 +216,12 @@ def _proto_fields(buf: bytes, where: str) -> list[tuple[int, int, int | bytes]]:
     """Decode one message into (field number, wire type, value) triples in order.
 
     Varints come back as int, fixed32/64 as unsigned int, length-delimited fields as bytes."""
-    fields = []
+    fields: list[tuple[int, int, int | bytes]] = []
     pos = 0
     while pos < len(buf):
         key, pos = _varint(buf, pos, where)
         field, wire = key >> 3, key & 7
+        value: int | bytes
         if wire == 0:
             value, pos = _varint(buf, pos, where)
         elif wire == 1:
@@ -239,6 +240,20 @@ def _proto_fields(buf: bytes, where: str) -> list[tuple[int, int, int | bytes]]:
             raise DataError(f"{where}: unsupported protobuf wire type {wire} (field {field})")
         fields.append((field, wire, value))
     return fields
+
+
+def _int(value: int | bytes, field: int, where: str) -> int:
+    """A numeric (varint / fixed) field's value; a length-delimited one there means a corrupt message."""
+    if isinstance(value, bytes):
+        raise DataError(f"{where}: field {field} is length-delimited, expected a number")
+    return value
+
+
+def _bytes(value: int | bytes, field: int, where: str) -> bytes:
+    """A length-delimited field's value (a sub-message); a number there means a corrupt message."""
+    if not isinstance(value, bytes):
+        raise DataError(f"{where}: field {field} is a number, expected a length-delimited value")
+    return value
 
 
 def _signed64(v: int) -> int:
@@ -264,9 +279,9 @@ def _parse_shape(buf: bytes, where: str) -> tuple[int, ...]:
     for field, _, value in _proto_fields(buf, where):
         if field == 2:  # repeated Dim { int64 size = 1; string name = 2; }
             size = 0
-            for f2, _, v2 in _proto_fields(value, where):
+            for f2, _, v2 in _proto_fields(_bytes(value, field, where), where):
                 if f2 == 1:
-                    size = _signed64(v2)
+                    size = _signed64(_int(v2, f2, where))
             if size < 0:
                 raise DataError(f"{where}: tensor has an unknown dimension ({size})")
             dims.append(size)
@@ -282,17 +297,17 @@ def _parse_entry(name: str, buf: bytes, where: str) -> TensorEntry:
     crc = None
     for field, _, value in _proto_fields(buf, where):
         if field == 1:
-            dtype_id = value
+            dtype_id = _int(value, field, where)
         elif field == 2:
-            shape = _parse_shape(value, where)
+            shape = _parse_shape(_bytes(value, field, where), where)
         elif field == 3:
-            shard_id = value
+            shard_id = _int(value, field, where)
         elif field == 4:
-            offset = value
+            offset = _int(value, field, where)
         elif field == 5:
-            size = value
+            size = _int(value, field, where)
         elif field == 6:
-            crc = _unmask_crc(value)
+            crc = _unmask_crc(_int(value, field, where))
         elif field == 7:
             raise DataError(f"{where}: tensor {name!r} is stored as slices, which this reader does not support")
     dtype = _TF_DTYPES.get(dtype_id)

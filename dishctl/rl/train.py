@@ -20,7 +20,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import torch
@@ -102,7 +102,7 @@ def apply_init(learner: PPOLearner, init: str | Path, n_h: int) -> dict[str, Any
                 m.weight.copy_(t[f"actor.{i}.weight"])
                 m.bias.copy_(t[f"actor.{i}.bias"])
             for net in learner.critics.nets:
-                cl = [m for m in net if isinstance(m, torch.nn.Linear)]
+                cl = [m for m in cast(torch.nn.Sequential, net) if isinstance(m, torch.nn.Linear)]
                 for i, m in enumerate(cl):
                     w = t[f"critic.{i}.weight"]
                     m.weight.copy_(w[:, :n_s] if i == 0 else w)

@@ -38,12 +38,12 @@ from dishctl.sim._quat import heading, quat_about_y, quat_conj, quat_log, quat_m
 FRAME_SIZE = 44
 _WXYZ_STARTS = (4, 8, 12, 16, 21, 25, 30, 35, 39)  # root + 8 spherical joints, in the raw frame
 # Raw-frame column of each joint coordinate (36,) in pybullet order (xyzw for quaternions).
-_JOINT_COLS = []
+_joint_cols: list[int] = []
 _col = 8
 for _dof in layout.JOINT_DOFS:
-    _JOINT_COLS += [_col + 1, _col + 2, _col + 3, _col] if _dof == 4 else [_col]
+    _joint_cols += [_col + 1, _col + 2, _col + 3, _col] if _dof == 4 else [_col]
     _col += _dof
-_JOINT_COLS = np.array(_JOINT_COLS)
+_JOINT_COLS = np.array(_joint_cols)
 # Pose coordinates of spherical joints (8, 4) and revolute joints (4,) in the 36-vector.
 _SPH_COORDS = layout.JOINT_OFFSETS[layout.SPHERICAL][:, None] + np.arange(4)[None, :]
 _REV_COORDS = layout.JOINT_OFFSETS[layout.REVOLUTE]
@@ -151,10 +151,10 @@ def parse_clip(data: object, path: str) -> Clip:
         if i < len(frames) - 1 and not row[0] > 0.0:
             raise _frame_error(path, i, f"duration must be > 0, got {row[0]}")
         for s in _WXYZ_STARTS:
-            n = np.linalg.norm(row[s : s + 4])
-            if n < 1e-6:
+            norm = np.linalg.norm(row[s : s + 4])
+            if norm < 1e-6:
                 raise _frame_error(path, i, f"zero quaternion at columns {s}..{s + 3}")
-            row[s : s + 4] /= n
+            row[s : s + 4] /= norm
         rows.append(row)
     F = np.stack(rows)  # (N, 44)
     durations = F[:-1, 0].copy()

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -78,6 +79,12 @@ class DishModel(InternalModel):
     kind = DISH
     control = "h"
 
+    # Buffers, registered in __init__; declared so they type as Tensor, not Tensor | Module.
+    x_mean: Tensor
+    x_std: Tensor
+    rm_index: Tensor
+    rm_sign: Tensor
+
     def __init__(self, cfg: APIAEConfig, meta: ModelMeta, seed: int = 0):
         super().__init__()
         if meta.n_h != cfg.n_h:
@@ -99,7 +106,7 @@ class DishModel(InternalModel):
         self.register_buffer("rm_sign", torch.tensor(meta.root_motion_sign, dtype=torch.float32))
 
     # ---------------------------------------------------------------- data normalisation
-    def set_normalisation(self, x_mean: Tensor, x_std: Tensor, **_: Any) -> None:
+    def set_normalisation(self, x_mean: Tensor | np.ndarray, x_std: Tensor | np.ndarray, **_: Any) -> None:
         """Store the training data's feature mean/std (the model works in normalised units)."""
         with torch.no_grad():
             self.x_mean.copy_(torch.as_tensor(x_mean, dtype=torch.float32))
@@ -167,8 +174,9 @@ class DishModel(InternalModel):
         for k in range(K - 2, -1, -1):
             if keep_path:
                 zs_l[k + 1] = path[k + 1].gather(1, j.unsqueeze(-1).expand(B, L, n_z))
-            if ancestors[k] is not None:
-                j = ancestors[k].gather(1, j)
+            anc = ancestors[k]
+            if anc is not None:
+                j = anc.gather(1, j)
             dw_l[k] = dw[:, :, k].gather(1, j.unsqueeze(-1).expand(B, L, n_u))
         z0_l = z0.gather(1, j.unsqueeze(-1).expand(B, L, n_z))
         if keep_path:
@@ -193,7 +201,7 @@ class DishModel(InternalModel):
         if h.shape != (xn.shape[0], xn.shape[1] - 1, self.n_u):
             raise DataError(f"commands must be (B, K-1, {self.n_u}) = {(xn.shape[0], xn.shape[1] - 1, self.n_u)}, got {tuple(h.shape)}")
         mu0, var0, uff = self.inf(xn)
-        first = None
+        first: Tensor | None = None
         envelope = cfg.adapt_grad == "envelope" and torch.is_grad_enabled()
         for r in range(R):
             last = r == R - 1
@@ -212,6 +220,7 @@ class DishModel(InternalModel):
             if envelope:
                 d_mu, d_u = d_mu.detach(), d_u.detach()
             mu0, uff = mu0 + d_mu, uff + d_u
+        assert first is not None  # set by the first pass (R >= 1)
         return ElboResult(elbo=res.bound, elbo_first=first, ess=res.ess, last=res)
 
     def elbo(self, x: Tensor, h: Tensor, generator: torch.Generator | None = None, **kw: Any) -> ElboResult:
@@ -225,6 +234,7 @@ class DishModel(InternalModel):
         res = self.elbo_normalised(xn, h, generator, R=R, keep_path=True)
         alpha = res.last.logw.exp()[..., None, None]  # (B, L, 1, 1)
         path = res.last.path  # (B, L, K, n_z)
+        assert path is not None  # kept: keep_path=True
         x_hat = (alpha * self.gen.mean(path)).sum(1)
         z_mean = (alpha * path).sum(1)
         return x_hat, z_mean, res

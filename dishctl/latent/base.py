@@ -9,8 +9,9 @@ planar motion, so this is all the interface asks for.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -36,6 +37,21 @@ class InternalModel(nn.Module):
     n_noise: int = 0
     n_x: int = 0
     dt: float = 0.1
+
+    if TYPE_CHECKING:
+        # The fitting interface of the learned models (DishModel and the baselines), which the fit
+        # loop (`dishctl.latent.train`) and `dishctl.latent.quality` call on an InternalModel. Declared
+        # for the type checker only: the planner-only models (e.g. planning.analytic.UnicycleModel)
+        # do not have these, and at run time they still do not (getattr(model, "x_std", None) is None).
+        x_mean: torch.Tensor  # buffers (n_x,): the training data's feature mean / std
+        x_std: torch.Tensor
+
+        def set_normalisation(self, x_mean: torch.Tensor | np.ndarray, x_std: torch.Tensor | np.ndarray,
+                              **kw: Any) -> None: ...
+        def normalise(self, x: torch.Tensor) -> torch.Tensor: ...
+        def loss(self, batch: Any, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]: ...
+        def evaluate(self, batch: Any, generator: torch.Generator | None = None) -> dict[str, float]: ...
+        def latent(self, batch: Any, generator: torch.Generator | None = None) -> torch.Tensor: ...
 
     def initial_state(
         self, x_hist: torch.Tensor, n: int, generator: torch.Generator | None = None,

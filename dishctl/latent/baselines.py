@@ -19,6 +19,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -33,6 +34,14 @@ from dishctl.registry import SAS, SHS, ZAZ
 class _NormalisedModel(InternalModel):
     """Shared plumbing: feature/action normalisation buffers, root-motion reading, persistence."""
 
+    # Buffers, registered in __init__; declared so they type as Tensor, not Tensor | Module.
+    x_mean: Tensor
+    x_std: Tensor
+    a_mean: Tensor
+    a_std: Tensor
+    rm_index: Tensor
+    rm_sign: Tensor
+
     def __init__(self, cfg: BaselineConfig, meta: ModelMeta, dt: float):
         super().__init__()
         self.cfg, self.meta = cfg, meta
@@ -46,8 +55,9 @@ class _NormalisedModel(InternalModel):
         self.register_buffer("rm_index", torch.tensor(meta.root_motion_index, dtype=torch.long))
         self.register_buffer("rm_sign", torch.tensor(meta.root_motion_sign, dtype=torch.float32))
 
-    def set_normalisation(self, x_mean: Tensor, x_std: Tensor, a_mean: Tensor | None = None,
-                          a_std: Tensor | None = None, **_: Any) -> None:
+    def set_normalisation(self, x_mean: Tensor | np.ndarray, x_std: Tensor | np.ndarray,
+                          a_mean: Tensor | np.ndarray | None = None, a_std: Tensor | np.ndarray | None = None,
+                          **_: Any) -> None:
         with torch.no_grad():
             self.x_mean.copy_(torch.as_tensor(x_mean, dtype=torch.float32))
             self.x_std.copy_(torch.as_tensor(x_std, dtype=torch.float32).clamp_min(1e-6))

@@ -15,7 +15,7 @@ import json
 import pickle
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 
@@ -24,6 +24,8 @@ from dishctl.registry import MODELS
 
 if TYPE_CHECKING:
     from dishctl.latent.base import InternalModel
+
+_Model = TypeVar("_Model", bound="InternalModel")
 
 FORMAT = "dishctl-internal-model"
 VERSION = 1
@@ -74,7 +76,7 @@ def save_model(model: "InternalModel", path: str | Path) -> None:
     tmp.replace(path)
 
 
-def load_weights(model: "InternalModel", state: dict[str, Any], source: str = "") -> "InternalModel":
+def load_weights(model: _Model, state: dict[str, Any], source: str = "") -> _Model:
     """Load a payload's state dict; weights that do not fit the model's config are a `SchemaError`."""
     try:
         model.load_state_dict(state)

@@ -17,6 +17,7 @@ Parameters are initialised from an explicit `torch.Generator` (PyTorch's default
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -100,7 +101,8 @@ class _GaussianNLL(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, z, x, W1, b1, W2, b2, ls_min: float, row_tol: float = 0.0):  # type: ignore[override]
+    def forward(ctx: Any, z: Tensor, x: Tensor, W1: Tensor, b1: Tensor, W2: Tensor, b2: Tensor, ls_min: float,
+                row_tol: float = 0.0) -> Tensor:
         B, L, n_z = z.shape
         n_x = x.shape[-1]
         N = B * L
@@ -117,7 +119,7 @@ class _GaussianNLL(torch.autograd.Function):
         return nll
 
     @staticmethod
-    def backward(ctx, g):  # type: ignore[override]
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:
         z2, hid, g_mu, eq, ls, W1, W2 = ctx.saved_tensors
         N, n_x = g_mu.shape
         gcol = g.reshape(N, 1)
@@ -157,7 +159,7 @@ class _LocallyLinearStep(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, z, v, Wg, cg, Mv, dt: float):  # type: ignore[override]
+    def forward(ctx: Any, z: Tensor, v: Tensor, Wg: Tensor, cg: Tensor, Mv: Tensor, dt: float) -> Tensor:
         N, n_z = z.shape
         alpha = torch.softmax(torch.addmm(cg, z, Wg.t()), dim=-1)  # (N, n_m)
         C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
@@ -168,7 +170,7 @@ class _LocallyLinearStep(torch.autograd.Function):
         return z_new
 
     @staticmethod
-    def backward(ctx, gz):  # type: ignore[override]
+    def backward(ctx: Any, gz: Tensor) -> tuple[Tensor | None, ...]:
         z, alpha, phi, C, Wg, Mv = ctx.saved_tensors
         dt = ctx.dt
         N, n_z = z.shape
@@ -197,6 +199,10 @@ class GaussianDecoder(nn.Module):
     def forward(self, z: Tensor, detach_params: bool = False) -> tuple[Tensor, Tensor]:
         """z (..., n_z) -> mean (..., n_x), log-std (..., n_x) (autograd; any leading shape).
         `detach_params` evaluates with constant weights (gradients reach z only)."""
+        W1: Tensor  # Parameters, or their detached (plain Tensor) views
+        b1: Tensor
+        W2: Tensor
+        b2: Tensor
         W1, b1, W2, b2 = self.l1.weight, self.l1.bias, self.l2.weight, self.l2.bias
         if detach_params:
             W1, b1, W2, b2 = W1.detach(), b1.detach(), W2.detach(), b2.detach()

@@ -96,15 +96,15 @@ def _windows_ending_at_each_frame(ep: EpisodeSequence, K: int) -> tuple[np.ndarr
 
 @torch.no_grad()
 def latent_trajectories(model: InternalModel, episodes: Sequence[EpisodeSequence], K: int, seed: int = 0,
-                        batch_size: int = 256) -> list[dict[str, np.ndarray]]:
+                        batch_size: int = 256) -> list[dict[str, Any]]:
     """Per episode: the filtered latent state at every frame from K-1 on (posterior mean at the last
     frame of the window ending there), z (T-K+1, n_state), and the command applied from that frame,
-    h (T-K+1,). sas'/shs' have no latent: their normalised features."""
+    h (T-K+1,), and the episode index (int). sas'/shs' have no latent: their normalised features."""
     from dishctl.latent.train import Batch
 
     gen = torch.Generator().manual_seed(int(seed))
     a_mean, a_std = getattr(model, "a_mean", None), getattr(model, "a_std", None)
-    out = []
+    out: list[dict[str, Any]] = []
     model.eval()
     for ep in episodes:
         if len(ep) < K:
@@ -167,6 +167,7 @@ def latent_structure(trajs: list[dict[str, np.ndarray]], dt: float, gait_hz: flo
                 used += b - a
         if power is None or used == 0:
             continue
+        assert freqs is not None  # set together with power
         nz = freqs > 0.05
         total = power[nz].sum()
         band = nz & ((np.abs(freqs - gait_hz) <= band_hz) | (np.abs(freqs - 2 * gait_hz) <= band_hz))

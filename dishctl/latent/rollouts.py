@@ -113,7 +113,7 @@ class RolloutWriter:
             "env_config": json.dumps(env_config or {}, sort_keys=True, default=str),
         })
         comp = None if compression == "none" else compression
-        opts = {"compression": comp, "shuffle": comp is not None}
+        opts: dict[str, Any] = {"compression": comp, "shuffle": comp is not None}
         if comp == "gzip":
             opts["compression_opts"] = 4
         for name, dt in _STEP_FIELDS.items():

@@ -200,7 +200,18 @@ class Report:
         arts = self.of_stage("evaluate")
         if not arts:
             return lines + ["No `evaluate` artifact in this run.", ""]
-        # each (model, iteration) row from the evaluate artifact of the highest iteration that has it
+        c1, c2 = self._comp_rows(arts)
+        order = sorted(c1, key=lambda k: (list(MODEL_NAMES).index(k[0]) if k[0] in MODEL_NAMES else 9, k[1]))
+        lines += self._comp1_table(c1, order)
+        lines += ["", "### Comp2: per task (ours / paper)", ""]
+        lines += self._comp2_table(c2, order) + [""]
+        return lines + self._path_figures(c1, order) + [""]
+
+    @staticmethod
+    def _comp_rows(arts: list[Artifact]) -> tuple[dict[tuple[str, int], tuple[dict, Artifact]],
+                                                  dict[tuple[str, int, str], tuple[dict, Artifact]]]:
+        """Comp1 rows by (model, iteration) and Comp2 rows by (model, iteration, task), each from the
+        evaluate artifact of the highest iteration that has it (artifacts come in iteration order)."""
         c1: dict[tuple[str, int], tuple[dict, Artifact]] = {}
         c2: dict[tuple[str, int, str], tuple[dict, Artifact]] = {}
         for a in arts:
@@ -210,19 +221,23 @@ class Report:
                 c1[(r["model"], int(r.get("iteration", it_a)))] = (r, a)
             for r in metrics.get("comp2", []):
                 c2[(r["model"], int(r.get("iteration", it_a)), r["task"])] = (r, a)
-        order = sorted(c1, key=lambda k: (list(MODEL_NAMES).index(k[0]) if k[0] in MODEL_NAMES else 9, k[1]))
+        return c1, c2
+
+    def _comp1_table(self, c1: dict[tuple[str, int], tuple[dict, Artifact]], order: list[tuple[str, int]]) -> list[str]:
         rows = []
         for k in order:
             r, a = c1[k]
             cells = [_cell(r, m) for m in METRICS]
             paper = [_paper(PAPER_COMP1.get(k), m) for m in METRICS]
             rows.append([model_label(*k), f"{r['episodes']}", f"{r['falls']}", *cells, *paper, self.use(a)])
-        lines += ["Ours: mean +- std over episodes (metres; recon in units of the feature std); F = the "
-                  "humanoid fell in some episode of that row (the mean before the fall is in metrics.json). "
-                  "Paper: Table Comp1 of Ha, Park et al. (2021).", ""]
-        lines += _table(["model", "episodes", "falls", "recon", "ref-true", "plan-ref", "plan-true",
-                         "paper recon", "paper ref-true", "paper plan-ref", "paper plan-true", "artifact"], rows)
-        lines += ["", "### Comp2: per task (ours / paper)", ""]
+        lines = ["Ours: mean +- std over episodes (metres; recon in units of the feature std); F = the "
+                 "humanoid fell in some episode of that row (the mean before the fall is in metrics.json). "
+                 "Paper: Table Comp1 of Ha, Park et al. (2021).", ""]
+        return lines + _table(["model", "episodes", "falls", "recon", "ref-true", "plan-ref", "plan-true",
+                               "paper recon", "paper ref-true", "paper plan-ref", "paper plan-true", "artifact"], rows)
+
+    @staticmethod
+    def _comp2_table(c2: dict[tuple[str, int, str], tuple[dict, Artifact]], order: list[tuple[str, int]]) -> list[str]:
         rows = []
         for k in order:
             row = [model_label(*k)]
@@ -231,23 +246,24 @@ class Report:
                 if got is None:
                     row += ["–"] * 3
                     continue
-                r, _ = got
                 pp = PAPER_COMP2.get((k[0], k[1], task))
-                row += [f"{_cell(r, m)} / {_paper(pp, m)}" for m in ("ref_true", "plan_ref", "plan_true")]
+                row += [f"{_cell(got[0], m)} / {_paper(pp, m)}" for m in ("ref_true", "plan_ref", "plan_true")]
             eps = [str(c2[(k[0], k[1], t)][0]["episodes"]) for t in TASKS if (k[0], k[1], t) in c2]
             rows.append(row + ["/".join(eps)])
         hdr = ["model"] + [f"{t}: {m}" for t in TASKS for m in ("ref-true", "plan-ref", "plan-true")] + ["episodes"]
-        lines += _table(hdr, rows) + [""]
+        return _table(hdr, rows)
+
+    def _path_figures(self, c1: dict[tuple[str, int], tuple[dict, Artifact]], order: list[tuple[str, int]]) -> list[str]:
+        lines = []
         for k in order:
-            _, a = c1[k]
+            files = c1[k][1].manifest.get("files", {})
             for task in TASKS:
-                files = a.manifest.get("files", {})
                 name = next((n for n in (f"paths_{k[0]}_iter{k[1]}_{task}.png", f"paths_{k[0]}_{task}.png")
                              if n in files), None)
-                g = self.fig(a, name, f"paths {model_label(*k)} {task}") if name else None
+                g = self.fig(c1[k][1], name, f"paths {model_label(*k)} {task}") if name else None
                 if g:
                     lines.append(g)
-        return lines + [""]
+        return lines
 
     def navigation(self) -> list[str]:
         lines = ["## 4. Navigation", ""]

@@ -548,6 +548,7 @@ class ArtifactStore:
         return self.check(art) if check else art
 
     def _missing(self, aid: str, path: Path, key: ArtifactKey | None) -> str:
+        """The message for an artifact that is not there: why, and how to make it or where it is."""
         msg = f"artifact {aid!r} not found under {self.root}"
         if (path.parent / (_PARTIAL + path.name)).exists():
             return msg + " (it exists but is unfinished: rerun the stage that makes it to resume)"
@@ -555,24 +556,39 @@ class ArtifactStore:
         if ".." in parts or len(parts) != 3 or not parts[1].startswith("iter-"):
             return msg + " (artifact ids look like <run>/iter-<l>/<stage>[-<variant>])"
         run, it, name = parts
-        try:
-            elsewhere = [r.name for r in sorted(self.root.iterdir()) if r.is_dir() and r.name != run
-                         and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
-        except OSError:  # another run's folder is unreadable: no hint from there
-            elsewhere = []
-        stage = key.stage if key else next((s for s in sorted(MAKE_COMMANDS, key=len, reverse=True)
-                                            if name == s or name.startswith(s + "-")), None)
-        hints = []
-        if stage is not None:
-            variant = key.variant if key else name[len(stage) + 1:] or ""
-            cmd = make_command(stage, run, it[5:], variant)
-            if cmd:
-                hints.append(f"make it with `{cmd}`")
-        if elsewhere:
-            hints.append("or use " + ", ".join(f"--run {r}" for r in elsewhere) + " (has it)")
+        hints = self._missing_hints(run, it, name, key)
         if not (self.root / run).is_dir():
             msg += f"; there is no run {run!r}"
         return msg + ("; " + " ".join(hints) if hints else "")
+
+    def _missing_hints(self, run: str, it: str, name: str, key: ArtifactKey | None) -> list[str]:
+        """Hints for a missing `run/it/name`: the command that makes it, then other runs that have it."""
+        elsewhere = self._runs_having(run, it, name)
+        hints = []
+        cmd = self._make_command_for(run, it, name, key)
+        if cmd:
+            hints.append(f"make it with `{cmd}`")
+        if elsewhere:
+            hints.append("or use " + ", ".join(f"--run {r}" for r in elsewhere) + " (has it)")
+        return hints
+
+    def _runs_having(self, run: str, it: str, name: str) -> list[str]:
+        """Runs other than `run` with a finished `it/name` artifact, by name."""
+        try:
+            return [r.name for r in sorted(self.root.iterdir()) if r.is_dir() and r.name != run
+                    and (r / it / name / MANIFEST).is_file()] if self.root.is_dir() else []
+        except OSError:  # another run's folder is unreadable: no hint from there
+            return []
+
+    @staticmethod
+    def _make_command_for(run: str, it: str, name: str, key: ArtifactKey | None) -> str | None:
+        """The command that makes `run/it/name`, its stage from `key` or the longest known stage prefix of `name`."""
+        stage = key.stage if key else next((s for s in sorted(MAKE_COMMANDS, key=len, reverse=True)
+                                            if name == s or name.startswith(s + "-")), None)
+        if stage is None:
+            return None
+        variant = key.variant if key else name[len(stage) + 1:] or ""
+        return make_command(stage, run, it[5:], variant)
 
     def stale_reason(self, art: Artifact, config: Any, inputs: list[Artifact]) -> str | None:
         """Why `art` is not what `config` + `inputs` would make (None: it is up to date)."""

@@ -234,17 +234,13 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
          scalars: Callable[[dict[str, float]], None] | None = None) -> FitResult:
     _check_windows(train, cfg, "training windows")
     _check_windows(held, cfg, "held-out windows")
-    # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.
     device = cfg.device
-    n_shards = cfg.num_threads if device == "cpu" else 1
-    torch.set_num_threads(1 if n_shards > 1 else cfg.num_threads)
+    n_shards = _set_threads(cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = _initial_model(train, cfg, model).to(device)
-    if cfg.max_windows is not None and len(train) > cfg.max_windows:
-        train = train.subset(np.sort(np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_windows]))
+    train = _cap_training_windows(train, cfg)
     tr = WindowTensors(train, model, device)
-    ho_idx = np.random.default_rng(cfg.seed + 1).permutation(len(held))[: cfg.eval_windows]
-    ho = WindowTensors(held.subset(np.sort(ho_idx)), model, device)
+    ho = WindowTensors(_held_out_sample(held, cfg), model, device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     curve, prog, best_state = _resume(ckpt, model, opt, gen, cfg)
@@ -255,25 +251,21 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     sharded = ShardedStep(n_shards, flush_denormal=True)
     start_epoch = prog.epoch
     for epoch in range(start_epoch, cfg.epochs):
-        if cfg.lr_schedule == "cosine":
-            prog.lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
-        _set_lr(opt, prog.lr)
+        _schedule_lr(opt, prog, cfg, epoch)
         row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device)
         row["lr"] = prog.lr
         last = epoch + 1 == cfg.epochs
-        over_time = cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds
+        over_time = _over_time(cfg, t_start)
         converged = False
-        if (epoch + 1) % cfg.eval_every == 0 or last or over_time or epoch == start_epoch:
+        if _evaluation_due(cfg, epoch, start_epoch, last, over_time):
             best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state)
         curve.append(row)
         if scalars is not None:
             scalars(row)
         prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
-        if progress is not None:
-            info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s", "lr") if k in row}
-            progress(epoch + 1, cfg.epochs, "fit-latent", **info)
-        stop = "early_stop" if converged else "max_seconds" if over_time else None
-        if ckpt is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or last or stop):
+        _report_progress(progress, row, epoch, cfg)
+        stop = _stop_reason(converged, over_time)
+        if ckpt is not None and _checkpoint_due(cfg, epoch, last, stop):
             _save_state(ckpt, model, opt, prog, curve, gen, best_state)
         if stop:
             stopped = stop
@@ -282,14 +274,75 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     if best_state is not None and cfg.early_stop_patience is not None:
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
+    metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))
+    return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+
+
+def _set_threads(cfg: FitLatentConfig) -> int:
+    """Set torch's intra-op threads for this fit; the number of shard threads (see ShardedStep)."""
+    # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.
+    n_shards = cfg.num_threads if cfg.device == "cpu" else 1
+    torch.set_num_threads(1 if n_shards > 1 else cfg.num_threads)
+    return n_shards
+
+
+def _cap_training_windows(train: WindowSet, cfg: FitLatentConfig) -> WindowSet:
+    """At most cfg.max_windows training windows, a seeded random subset kept in order."""
+    if cfg.max_windows is not None and len(train) > cfg.max_windows:
+        train = train.subset(np.sort(np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.max_windows]))
+    return train
+
+
+def _held_out_sample(held: WindowSet, cfg: FitLatentConfig) -> WindowSet:
+    """The cfg.eval_windows held-out windows every evaluation uses, a seeded random subset kept in order."""
+    ho_idx = np.random.default_rng(cfg.seed + 1).permutation(len(held))[: cfg.eval_windows]
+    return held.subset(np.sort(ho_idx))
+
+
+def _schedule_lr(opt: torch.optim.Optimizer, prog: _Progress, cfg: FitLatentConfig, epoch: int) -> None:
+    """Set this epoch's learning rate: the cosine schedule's, else the plateau schedule's `prog.lr`."""
+    if cfg.lr_schedule == "cosine":
+        prog.lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
+    _set_lr(opt, prog.lr)
+
+
+def _over_time(cfg: FitLatentConfig, t_start: float) -> bool:
+    """Whether the fit has run past cfg.max_seconds since `t_start`."""
+    return cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds
+
+
+def _evaluation_due(cfg: FitLatentConfig, epoch: int, start_epoch: int, last: bool, over_time: bool) -> bool:
+    """Whether to evaluate after `epoch`: every eval_every epochs, at the end, and on the first epoch of a (re)start."""
+    return (epoch + 1) % cfg.eval_every == 0 or last or over_time or epoch == start_epoch
+
+
+def _report_progress(progress: ProgressFn | None, row: dict[str, float], epoch: int, cfg: FitLatentConfig) -> None:
+    """Pass the epoch's headline numbers to the progress callback, if any."""
+    if progress is not None:
+        info = {k: row[k] for k in ("train_loss", "held_elbo", "held_recon_rms", "windows_per_s", "lr") if k in row}
+        progress(epoch + 1, cfg.epochs, "fit-latent", **info)
+
+
+def _stop_reason(converged: bool, over_time: bool) -> str | None:
+    """Why the fit stops after this epoch ('early_stop', 'max_seconds'), or None to go on."""
+    return "early_stop" if converged else "max_seconds" if over_time else None
+
+
+def _checkpoint_due(cfg: FitLatentConfig, epoch: int, last: bool, stop: str | None) -> bool:
+    """Whether to write the checkpoint after `epoch`: every checkpoint_every epochs, at the end and on a stop."""
+    return bool((epoch + 1) % cfg.checkpoint_every == 0 or last or stop)
+
+
+def _fit_metrics(cfg: FitLatentConfig, curve: list[dict[str, float]], prog: _Progress, stopped: str,
+                 final: dict[str, float], n_train: int, n_held: int) -> dict[str, Any]:
+    """The fit's summary metrics: epochs run, why it stopped, the final held-out metrics and the median throughput."""
     wps = [r["windows_per_s"] for r in curve]
-    metrics = {
+    return {
         "model": cfg.model, "epochs": int(curve[-1]["epoch"]) if curve else 0, "stopped": stopped,
         "best_epoch": prog.best_epoch, "lr_final": prog.lr,
-        "train_windows": len(train), "held_windows": len(ho), **{f"held_{k}": v for k, v in final.items()},
+        "train_windows": n_train, "held_windows": n_held, **{f"held_{k}": v for k, v in final.items()},
         "windows_per_s_median": float(np.median(wps)) if wps else 0.0,
     }
-    return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
 
 
 def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel | None) -> InternalModel:

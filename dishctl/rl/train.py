@@ -321,11 +321,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     command_planner: a `dishctl.planning.commander.CommandPlannerSpec` (required at iteration >= 2):
     every sampling worker plans h with it on the iteration l-1 internal model.
     scalars: called with every row written to the log (e.g. a `dishctl.tblog.ScalarLog`)."""
-    if config.iteration >= 2 and command_planner is None:
-        raise ConfigError(f"imitate --iter {config.iteration}: the commands h come from the planner of iteration "
-                          f"{config.iteration - 1}'s internal model, and none was given (command_planner)")
-    if config.iteration == 1:
-        command_planner = None  # iteration 1: h = w^T onehot(t)
+    command_planner = _command_planner_for(config, command_planner)
     torch.set_num_threads(config.ppo.learner_threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -334,9 +330,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
     n_tasks, n_h = len(config.command_weights), 1
     cols = log_columns(n_tasks)
 
-    state = ckpt.load_checkpoint(latest) if resume and latest.is_file() else None
-    if state is not None:
-        _check_resumable(config, latest, state)
+    state = _resume_state(config, latest, resume)
     facts: EnvFacts = ckpt.facts_from_dict(state["facts"]) if state is not None else env_facts(spec)
     learner = PPOLearner(facts, n_h, n_tasks, config.network, config.ppo, config.seed)
     run, rows = _start(learner, state, init, n_h, log_path)
@@ -344,7 +338,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
 
     sampler = _sampler_of(config, spec, command_planner)
     steps = int(math.ceil(config.ppo.batch_size / sampler.n_envs_total))
-    evaluator = _Evaluator(spec, config) if config.eval_every and spec.kind == "humanoid" else None
+    evaluator = _evaluator_of(spec, config)
     call_t0 = time.monotonic()
     ran = 0
     last_row: dict[str, Any] = {}
@@ -355,8 +349,7 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
             while run.samples < config.total_samples:
                 row = _iteration(learner, sampler, steps, config, run, facts)
                 ran += 1
-                if evaluator is not None and run.iteration % config.eval_every == 0:
-                    row.update(evaluator(learner))
+                _evaluate_if_due(evaluator, learner, config, run, row)
                 writer.writerow(row)
                 logf.flush()
                 if scalars is not None:
@@ -364,21 +357,67 @@ def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = 
                 last_row = row
                 boundary = run.iteration % config.checkpoint_every == 0
                 finished = run.samples >= config.total_samples
-                stop = stop_after_iterations is not None and ran >= stop_after_iterations
-                stop = stop or (config.max_wall_s is not None and time.monotonic() - call_t0 >= config.max_wall_s)
+                stop = _interrupted(config, ran, stop_after_iterations, call_t0)
                 if boundary or finished or stop:
                     _save(out, config, spec, facts, n_h, run, learner, sampler.restarts)
-                if progress is not None:
-                    progress(run.samples, config.total_samples, "imitate", iteration=run.iteration,
-                             samples_per_s=row["samples_per_s"], reward_per_step=row["reward_per_step"],
-                             **{f"return_t{t}": row[f"return_t{t}"] for t in range(n_tasks)})
+                _report_progress(progress, config, run, row, n_tasks)
                 if finished or stop:
                     break
                 if boundary:
                     sampler.reseed(run.iteration)
     finally:
-        sampler.close()
-        if evaluator is not None:
-            evaluator.close()
+        _close(sampler, evaluator)
     return TrainResult(out, run.iteration, run.samples, run.wall_s, latest, log_path, last_row,
                        run.restarts + sampler.restarts)
+
+
+def _command_planner_for(config: ImitateConfig, command_planner: Any) -> Any:
+    """The planner of h for this iteration: None at iteration 1, required from iteration 2 on."""
+    if config.iteration >= 2 and command_planner is None:
+        raise ConfigError(f"imitate --iter {config.iteration}: the commands h come from the planner of iteration "
+                          f"{config.iteration - 1}'s internal model, and none was given (command_planner)")
+    if config.iteration == 1:
+        command_planner = None  # iteration 1: h = w^T onehot(t)
+    return command_planner
+
+
+def _resume_state(config: ImitateConfig, latest: Path, resume: bool) -> dict[str, Any] | None:
+    """The checkpoint to resume from (checked against `config`), or None for a fresh start."""
+    state = ckpt.load_checkpoint(latest) if resume and latest.is_file() else None
+    if state is not None:
+        _check_resumable(config, latest, state)
+    return state
+
+
+def _evaluator_of(spec: EnvSpec, config: ImitateConfig) -> _Evaluator | None:
+    """The periodic policy evaluator, for humanoid runs with eval_every set; else None."""
+    return _Evaluator(spec, config) if config.eval_every and spec.kind == "humanoid" else None
+
+
+def _evaluate_if_due(evaluator: _Evaluator | None, learner: PPOLearner, config: ImitateConfig, run: _Run,
+                     row: dict[str, Any]) -> None:
+    """Add the evaluation's columns to `row` every eval_every iterations."""
+    if evaluator is not None and run.iteration % config.eval_every == 0:
+        row.update(evaluator(learner))
+
+
+def _interrupted(config: ImitateConfig, ran: int, stop_after_iterations: int | None, call_t0: float) -> bool:
+    """Whether this call stops early: after stop_after_iterations iterations, or past max_wall_s since `call_t0`."""
+    stop = stop_after_iterations is not None and ran >= stop_after_iterations
+    return stop or (config.max_wall_s is not None and time.monotonic() - call_t0 >= config.max_wall_s)
+
+
+def _report_progress(progress: Callable[..., None] | None, config: ImitateConfig, run: _Run, row: dict[str, Any],
+                     n_tasks: int) -> None:
+    """Pass the iteration's samples, throughput, reward and per-task returns to the progress callback, if any."""
+    if progress is not None:
+        progress(run.samples, config.total_samples, "imitate", iteration=run.iteration,
+                 samples_per_s=row["samples_per_s"], reward_per_step=row["reward_per_step"],
+                 **{f"return_t{t}": row[f"return_t{t}"] for t in range(n_tasks)})
+
+
+def _close(sampler: Any, evaluator: _Evaluator | None) -> None:
+    """Close the sampler, then the evaluator."""
+    sampler.close()
+    if evaluator is not None:
+        evaluator.close()

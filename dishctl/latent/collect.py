@@ -202,6 +202,7 @@ class _EpisodePool:
         w["conn"].close()
 
     def run(self, jobs: Iterable[tuple[int, int, np.ndarray, int]]) -> Iterator[tuple[int, EpisodeData]]:
+        """(i, episode) for every job, in index order, as the workers finish them."""
         todo = iter(jobs)
         retry: deque[tuple[int, int, np.ndarray, int]] = deque()
         lost: dict[int, str] = {}  # episode -> how its first worker died
@@ -209,56 +210,86 @@ class _EpisodePool:
         next_i, exhausted = 0, False
         window = 2 * len(self.workers)  # episodes held out of order at most
         while True:
-            for w in self.workers:
-                if w["job"] is not None:
-                    continue
-                if not w["proc"].is_alive():  # died between episodes: nothing lost, a fresh one takes its place
-                    self._kill(w)
-                    self.restarts += 1
-                    w.update(self._start())
-                job = retry.popleft() if retry else None
-                if job is None and not exhausted:
-                    job = next(todo, None)
-                    exhausted = job is None
-                if job is None or job[0] >= next_i + window:
-                    if job is not None:
-                        retry.appendleft(job)
-                    continue
-                w["job"], w["since"] = job, time.monotonic()
-                try:
-                    w["conn"].send(job)
-                except OSError:
-                    pass  # it died just now: found below, and the episode retried
+            exhausted = self._assign_idle(todo, retry, exhausted, next_i + window)
             busy = [w for w in self.workers if w["job"] is not None]
             if not busy:
                 return
             wait([x for w in busy for x in (w["conn"], w["proc"].sentinel)], timeout=1.0)
             for w in busy:
-                try:
-                    msg = w["conn"].recv() if w["conn"].poll() else None
-                except (EOFError, OSError):
-                    msg = None
-                if msg is not None and msg[0] == "ready":
-                    w["since"], w["ready"] = time.monotonic(), True  # its episode's time starts now
-                elif msg is not None and msg[0] == "ok":
-                    i, ep = msg[1]
-                    ready[i] = ep
-                    w["job"] = None
-                elif msg is not None:  # deterministic: the same would happen on any worker
-                    exc = msg[2]
-                    if msg[3] and hasattr(exc, "add_note"):
-                        exc.add_note(f"in collect worker pid {w['proc'].pid}:\n{msg[3]}")
-                    raise exc
-                else:
-                    limit = self.timeout_s if w["ready"] else max(self.timeout_s, self.START_TIMEOUT_S)
-                    if not w["proc"].is_alive():
-                        self._replace(w, _exit_reason(w["proc"].exitcode), lost, retry)
-                    elif time.monotonic() - w["since"] > limit:
-                        self._replace(w, f"no answer within {limit:.0f} s" if w["ready"] else
-                                      f"not started within {limit:.0f} s", lost, retry)
+                self._receive(w, ready, lost, retry)
             while next_i in ready:
                 yield next_i, ready.pop(next_i)
                 next_i += 1
+
+    def _assign_idle(self, todo: Iterator[tuple[int, int, np.ndarray, int]], retry: deque, exhausted: bool,
+                     limit: int) -> bool:
+        """Give every idle worker a job (see `_assign`); whether `todo` is now exhausted."""
+        for w in self.workers:
+            if w["job"] is None:
+                exhausted = self._assign(w, todo, retry, exhausted, limit)
+        return exhausted
+
+    def _assign(self, w: dict[str, Any], todo: Iterator[tuple[int, int, np.ndarray, int]], retry: deque,
+                exhausted: bool, limit: int) -> bool:
+        """Send an idle worker the next job below episode `limit` (a retry first); whether `todo` is now exhausted."""
+        if not w["proc"].is_alive():  # died between episodes: nothing lost, a fresh one takes its place
+            self._kill(w)
+            self.restarts += 1
+            w.update(self._start())
+        job = retry.popleft() if retry else None
+        if job is None and not exhausted:
+            job = next(todo, None)
+            exhausted = job is None
+        if job is None or job[0] >= limit:
+            if job is not None:
+                retry.appendleft(job)
+            return exhausted
+        w["job"], w["since"] = job, time.monotonic()
+        try:
+            w["conn"].send(job)
+        except OSError:
+            pass  # it died just now: found below, and the episode retried
+        return exhausted
+
+    def _receive(self, w: dict[str, Any], ready: dict[int, EpisodeData], lost: dict[int, str], retry: deque) -> None:
+        """Act on a busy worker's message: started, an episode done (into `ready`), or its exception (raised);
+        without one, replace the worker if it died or timed out."""
+        msg = self._poll(w)
+        if msg is not None and msg[0] == "ready":
+            w["since"], w["ready"] = time.monotonic(), True  # its episode's time starts now
+        elif msg is not None and msg[0] == "ok":
+            i, ep = msg[1]
+            ready[i] = ep
+            w["job"] = None
+        elif msg is not None:  # deterministic: the same would happen on any worker
+            raise self._worker_error(w, msg)
+        else:
+            self._replace_if_lost(w, lost, retry)
+
+    @staticmethod
+    def _poll(w: dict[str, Any]) -> tuple | None:
+        """The worker's next message, or None if it has none (or its pipe is closed)."""
+        try:
+            return w["conn"].recv() if w["conn"].poll() else None
+        except (EOFError, OSError):
+            return None
+
+    @staticmethod
+    def _worker_error(w: dict[str, Any], msg: tuple) -> BaseException:
+        """The exception a worker sent, noted with the worker's pid and traceback."""
+        exc = msg[2]
+        if msg[3] and hasattr(exc, "add_note"):
+            exc.add_note(f"in collect worker pid {w['proc'].pid}:\n{msg[3]}")
+        return exc
+
+    def _replace_if_lost(self, w: dict[str, Any], lost: dict[int, str], retry: deque) -> None:
+        """Replace a silent busy worker that died or ran past its time limit (longer before it is ready)."""
+        limit = self.timeout_s if w["ready"] else max(self.timeout_s, self.START_TIMEOUT_S)
+        if not w["proc"].is_alive():
+            self._replace(w, _exit_reason(w["proc"].exitcode), lost, retry)
+        elif time.monotonic() - w["since"] > limit:
+            self._replace(w, f"no answer within {limit:.0f} s" if w["ready"] else
+                          f"not started within {limit:.0f} s", lost, retry)
 
     def _replace(self, w: dict[str, Any], why: str, lost: dict[int, str], retry: deque) -> None:
         job = w["job"]

@@ -70,8 +70,21 @@ def register_make_command(stage: str, template: str, default_variant: str = "") 
     MAKE_COMMANDS[stage] = (template, default_variant)
 
 
+def _load_stage_declarations() -> None:
+    """Import the stage declarations (which register their commands) if nobody has yet: the store
+    is usable without the CLI, and its remedies should not depend on what was imported first."""
+    if MAKE_COMMANDS:
+        return
+    try:
+        from stages._common import all_stages
+    except ImportError:  # the library without the stages package: no remedies
+        return
+    all_stages()
+
+
 def make_command(stage: str, run: str, iteration: Any, variant: str | None) -> str | None:
     """The command that makes the artifact (stage, run, iteration, variant), or None if unknown."""
+    _load_stage_declarations()
     if stage not in MAKE_COMMANDS:
         return None
     template, default = MAKE_COMMANDS[stage]
@@ -583,6 +596,7 @@ class ArtifactStore:
     @staticmethod
     def _make_command_for(run: str, it: str, name: str, key: ArtifactKey | None) -> str | None:
         """The command that makes `run/it/name`, its stage from `key` or the longest known stage prefix of `name`."""
+        _load_stage_declarations()
         stage = key.stage if key else next((s for s in sorted(MAKE_COMMANDS, key=len, reverse=True)
                                             if name == s or name.startswith(s + "-")), None)
         if stage is None:

@@ -118,14 +118,16 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
     return lines
 
 
+_MODEL_OPTION = Option("model", "--model", DISH, "Internal model: " + MODELS.help() + ".")
+
 STAGE = Stage(
     name="fit-latent", section="fit_latent",
-    variant_option=("--model", DISH),
+    variant_option=(_MODEL_OPTION.flag, _MODEL_OPTION.default),
     summary="Fit the internal model (APIAE latent SDE, or an ablation baseline) on collected rollouts.",
     key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "fit-latent", _model(o)),
     inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: f"fit-latent-{_model(o)}",
     options=(
-        Option("model", "--model", DISH, "Internal model: " + MODELS.help() + "."),
+        _MODEL_OPTION,
         Option("rollouts", "--rollouts", help="collect-rollouts artifact id (default: this iteration's)."),
         Option("init", "--init", help="fit-latent artifact id to warm-start from, at any iteration (default: "
                "iteration l-1's model at l >= 2 with fit_latent.warm_start, else a fresh initialisation); "

@@ -40,6 +40,10 @@ VARIANTS = {
     "B": ("A + command switching every U(1,3) s", COMMON + SWITCH),
     "C": ("A + optimiser (noise 0.05, rate 0.5, KL-adaptive 0.01)", COMMON + OPTIMISER),
     "D": ("C + command switching every U(1,3) s", COMMON + OPTIMISER + SWITCH),
+    # 2026-12-17, from the reference policy (A continued to 6.46M samples; its right turn flat at
+    # -34 ... -36 deg/s over the last 4M): a 4x actor step, and the weak right task drawn half the time
+    "F": ("A + actor Adam step 2e-5 (4x)", COMMON + ["imitate.ppo.actor_opt.lr=2.0e-5"]),
+    "E": ("A + task draws 1/4, 1/4, 1/2 (right task twice as often)", COMMON + ["imitate.task_weights=[1.0,1.0,2.0]"]),
 }
 
 

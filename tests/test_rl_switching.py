@@ -99,3 +99,42 @@ def test_kl_adaptive_step_shrinks_when_steps_are_too_large_and_grows_when_too_sm
     fixed.cfg = fixed.cfg.model_copy(update={"desired_kl": None})
     fixed.update(batch, noise=0.2)
     assert fixed.actor_lr == 1e-4
+
+
+def _episode_tasks(seg) -> list[int]:
+    """The task of each episode start (step 0 and every step after an end) over all envs."""
+    ends = seg.terminated | seg.truncated
+    out = []
+    for e in range(seg.task.shape[0]):
+        out.append(int(seg.task[e, 0]))
+        out += [int(seg.task[e, k + 1]) for k in np.flatnonzero(ends[e, :-1])]
+    return out
+
+
+def test_task_weights_set_how_often_each_task_starts_an_episode():
+    spec = EnvSpec("toy", ToyEnvConfig(episode_steps=5).model_dump())
+    only_right = RolloutWorker(spec, 2, 0, 1, W, [0, 1, 2], task_weights=[0.0, 0.0, 1.0])
+    only_right.reseed(0)
+    assert set(_episode_tasks(only_right.sample(_params(), 100))) == {2}
+    weighted = RolloutWorker(spec, 4, 0, 1, W, [0, 1, 2], task_weights=[1.0, 1.0, 2.0])
+    weighted.reseed(0)
+    starts = np.asarray(_episode_tasks(weighted.sample(_params(), 500)))
+    assert len(starts) >= 300
+    share = np.bincount(starts, minlength=3) / len(starts)
+    np.testing.assert_allclose(share, [0.25, 0.25, 0.5], atol=0.07)
+    # a switch draws among the other tasks by their weights: from task 2, never back to it, 0 and 1 alike
+    sw = RolloutWorker(spec, 2, 0, 1, W, [0, 1, 2], switch_every_s=(0.1, 0.1), task_weights=[0.0, 1.0, 3.0])
+    sw.reseed(0)
+    seg = sw.sample(_params(), 100)
+    assert set(np.unique(seg.task)) <= {1, 2} and sw.switches > 0
+
+
+def test_task_weights_are_checked_against_the_trained_tasks():
+    from dishctl.rl.config import ImitateConfig
+
+    assert ImitateConfig(task_weights=[1, 1, 2]).task_weights == [1, 1, 2]
+    for bad in ([1, 1], [0, 0, 0], [1, -1, 1], [1, float("nan"), 1]):
+        with pytest.raises(ValueError, match="task_weights"):
+            ImitateConfig(task_weights=bad)
+    with pytest.raises(ValueError, match="task_weights"):
+        ImitateConfig(tasks=[0, 2], task_weights=[1, 1, 1])

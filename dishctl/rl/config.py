@@ -7,6 +7,7 @@ lives here so a run is fully described by its resolved config.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, Optional
 
 from pydantic import Field, model_validator
@@ -170,6 +171,11 @@ class ImitateConfig(StrictModel):
         [-1.0, 0.0, 1.0], description="w in h = w^T onehot(t) at iteration 1 (task 0 left, 1 straight, 2 right)"
     )
     tasks: Optional[list[int]] = Field(None, description="task ids trained; None: all of command_weights")
+    task_weights: Optional[list[float]] = Field(
+        None,
+        description="relative probability of drawing each trained task at an episode start (and at a switch, "
+        "among the others); None: uniform. Not in DeepMimic (one clip per policy): a flagged option for a weak task",
+    )
     total_samples: int = Field(2_000_000, gt=0, description="stop after this many samples")
     checkpoint_every: int = Field(10, gt=0, description="iterations between checkpoints")
     max_wall_s: Optional[float] = Field(
@@ -207,6 +213,11 @@ class ImitateConfig(StrictModel):
             bad = [t for t in self.tasks if not 0 <= t < len(self.command_weights)]
             if bad or not self.tasks:
                 raise ValueError(f"imitate.tasks {self.tasks}: ids must lie in [0, {len(self.command_weights)})")
+        if self.task_weights is not None:
+            n, tw = len(self.task_ids()), self.task_weights
+            if len(tw) != n or not all(math.isfinite(x) and x >= 0 for x in tw) or sum(tw) <= 0:
+                raise ValueError(f"imitate.task_weights {tw}: need {n} finite weights >= 0 (one per trained task), "
+                                 "not all zero")
         return self
 
     def task_ids(self) -> list[int]:

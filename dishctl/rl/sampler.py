@@ -124,7 +124,8 @@ class RolloutWorker:
 
     def __init__(self, env_spec: EnvSpec, n_envs: int, worker_index: int, seed: int,
                  command_weights: list[float], tasks: list[int], restart: int = 0,
-                 switch_every_s: tuple[float, float] | None = None, commander: Any = None):
+                 switch_every_s: tuple[float, float] | None = None, commander: Any = None,
+                 task_weights: list[float] | None = None):
         self.env_spec = env_spec
         self.switch_every_s = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
         self.n_envs = n_envs
@@ -132,6 +133,7 @@ class RolloutWorker:
         self.seed = seed
         self.w = np.asarray(command_weights, dtype=np.float64)
         self.tasks = list(tasks)
+        self.task_weights = None if task_weights is None else np.asarray(task_weights, dtype=np.float64)
         self.restart = restart
         self.envs = [make_env(env_spec) for _ in range(n_envs)]
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0, worker_index, restart]))
@@ -173,7 +175,7 @@ class RolloutWorker:
             self._reset_env(e)
 
     def _reset_env(self, e: int) -> None:
-        t = int(self.tasks[int(self.rng.integers(len(self.tasks)))])
+        t = self._draw_task(self.tasks, self.task_weights)
         h = np.array([self.w[t]])  # iteration 1: h = w^T onehot(t)
         obs, info = self.envs[e].reset(seed=int(self.rng.integers(2**31 - 1)), options={"task": t, "h": h, "phase": None})
         self.obs[e], self.info[e] = np.asarray(obs, dtype=np.float64), info
@@ -184,6 +186,11 @@ class RolloutWorker:
         self.ep_return[e], self.ep_len[e] = 0.0, 0
         self._draw_switch(e)
 
+    def _draw_task(self, tasks: list[int], weights: np.ndarray | None) -> int:
+        if weights is None:  # uniform: the stream of draws of runs made before task weights existed
+            return int(tasks[int(self.rng.integers(len(tasks)))])
+        return int(tasks[int(self.rng.choice(len(tasks), p=weights / weights.sum()))])
+
     def _draw_switch(self, e: int) -> None:
         if self.switch_every_s is None or len(self.tasks) < 2:
             return
@@ -193,8 +200,9 @@ class RolloutWorker:
 
     def _switch(self, e: int) -> None:
         """Another task for env e inside its episode (h = w^T onehot(t'))."""
-        others = [t for t in self.tasks if t != int(self.task[e])]
-        t = int(others[int(self.rng.integers(len(others)))])
+        keep = [i for i, t in enumerate(self.tasks) if t != int(self.task[e])]
+        w = None if self.task_weights is None else self.task_weights[keep]
+        t = self._draw_task([self.tasks[i] for i in keep], w if w is None or w.sum() > 0 else None)
         h = np.array([self.w[t]])
         self.envs[e].switch_task(t, h)
         if self.commander is not None:  # plan for the new task's reference at once
@@ -298,6 +306,7 @@ class WorkerArgs:
     restart: int = 0
     switch_every_s: tuple[float, float] | None = None
     commander: Any = None  # dishctl.planning.commander.CommandPlannerSpec: h from the l-1 planner
+    task_weights: list[float] | None = None
 
 
 class Sampler:
@@ -628,12 +637,14 @@ class RaySampler(Sampler):
 def make_sampler(backend: str, env_spec: EnvSpec, n_workers: int, envs_per_worker: int, seed: int,
                  command_weights: list[float], tasks: list[int], ray_address: str | None = None,
                  timeout_s: float = 600.0, max_restarts: int = 20,
-                 switch_every_s: Sequence[float] | None = None, commander: Any = None) -> Sampler:
+                 switch_every_s: Sequence[float] | None = None, commander: Any = None,
+                 task_weights: Sequence[float] | None = None) -> Sampler:
     """Build the sampler of `backend` ('inline' | 'local' | 'ray') with `n_workers` workers;
     `commander` (a CommandPlannerSpec): every worker plans h with it (iteration l >= 2)."""
     sw = None if switch_every_s is None else (float(switch_every_s[0]), float(switch_every_s[1]))
+    tw = None if task_weights is None else [float(x) for x in task_weights]
     args = [WorkerArgs(env_spec, envs_per_worker, i, seed, list(command_weights), list(tasks), switch_every_s=sw,
-                       commander=commander)
+                       commander=commander, task_weights=tw)
             for i in range(n_workers)]
     if backend == "inline":
         return InlineSampler(args)

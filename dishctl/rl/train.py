@@ -260,7 +260,7 @@ def _sampler_of(config: ImitateConfig, spec: EnvSpec, command_planner: Any) -> A
     return make_sampler(sc.backend, spec, n_workers, sc.envs_per_worker, config.seed, config.command_weights,
                         config.task_ids(), ray_address=sc.ray_address, timeout_s=sc.worker_timeout_s,
                         max_restarts=sc.max_restarts, switch_every_s=config.commands.switch_every_s,
-                        commander=command_planner)
+                        commander=command_planner, task_weights=config.task_weights)
 
 
 def _save(out: Path, config: ImitateConfig, spec: EnvSpec, facts: EnvFacts, n_h: int, run: _Run,

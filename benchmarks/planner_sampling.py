@@ -2,7 +2,7 @@
 it needs, on the real humanoid with a trained policy and internal model.
 
     nice -n 19 .venv/bin/python benchmarks/planner_sampling.py [--policy PATH] [--model PATH]
-        [--steps 300] [--seconds 40] [--particles 128] [--quality 1024,256,128]
+        [--steps 300] [--seconds 40] [--particles 128] [--passes R] [--quality 1024,256,128,128x1]
         [--quality-steps 3000] [--out results.json]
 
 Cost: two sampling workers in this one process (single-threaded numpy / torch, as in a worker
@@ -13,7 +13,8 @@ and where a plan's time goes (reference path, the model's inference of z_1, the 
 
 Quality: an iteration-2 worker samples --quality-steps steps per env, recording every replanning's
 inputs; each particle count of --quality replans all of them (seeds 0..2), so the counts are
-compared on the same states. The plan-ref error is the RMS [m] between a plan's mean path and the
+compared on the same states; an entry NxR also sets the passes of the model's inference of z_1
+(planner.infer_passes = R; the plain N keeps the config's). The plan-ref error is the RMS [m] between a plan's mean path and the
 reference root path it was asked to follow (k = 1..K_plan), over all plans.
 
 Defaults use the shipped reference artifacts (read-only): artifacts/reference/iter-1/imitate and
@@ -92,7 +93,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=300, help="steps per env per sample call")
     ap.add_argument("--seconds", type=float, default=40.0, help="total timing of the cost part")
     ap.add_argument("--particles", type=int, default=None, help="particles of the cost part (default: the config's)")
-    ap.add_argument("--quality", default="1024,256,128", help="particle counts of the quality part ('' to skip)")
+    ap.add_argument("--passes", type=int, default=None, help="planner.infer_passes of the cost part (default: the config's)")
+    ap.add_argument("--quality", default="1024,256,128",
+                    help="particle counts of the quality part, N or NxR (R = inference passes); '' to skip")
     ap.add_argument("--quality-steps", type=int, default=3000, help="steps per env per particle count")
     ap.add_argument("--history", type=int, default=None, help="command_planner.history_steps (default: the config's)")
     ap.add_argument("--out", type=Path, default=None)
@@ -106,6 +109,9 @@ def main(argv=None):
     if args.history:
         base_cfg = base_cfg.model_copy(update={"history_steps": args.history})
     n_cost = args.particles or base_cfg.planner.n_particles
+
+    if args.passes:
+        base_cfg = base_cfg.model_copy(update={"planner": base_cfg.planner.model_copy(update={"infer_passes": args.passes})})
 
     def planner_spec(n: int) -> CommandPlannerSpec:
         cfg = base_cfg.model_copy(update={"planner": base_cfg.planner.model_copy(update={"n_particles": n})})
@@ -163,12 +169,13 @@ def _quality(args, out, spec, weights, params, planner_spec):
     on the different episodes their own commands would have produced)."""
     from dishctl.planning.planner import ParticlePlanner
 
-    counts = [int(v) for v in args.quality.split(",") if v.strip()]
+    rows = [v.strip().lower().split("x") for v in args.quality.split(",") if v.strip()]
+    counts = [(int(r[0]), int(r[1]) if len(r) > 1 else None) for r in rows]
     if not counts:
         if args.out:
             args.out.write_text(json.dumps(out, indent=2))
         return out
-    w = worker(spec, weights, 7, args.envs, planner_spec(max(counts)))
+    w = worker(spec, weights, 7, args.envs, planner_spec(max(n for n, _ in counts)))
     problems = []
     orig = w.commander.planner.plan
 
@@ -186,10 +193,11 @@ def _quality(args, out, spec, weights, params, planner_spec):
                       "fall_frac": float(np.mean([e["fell"] for e in eps])) if eps else float("nan"), "rows": []}
     print(f"quality: {len(problems)} planning problems from {len(eps)} episodes "
           f"({out['quality']['fall_frac']:.2f} fell), each replanned with every particle count, seeds 0..2")
-    for n in counts:
+    for n, passes in counts:
         sq, cnt, c0 = [], 0, time.process_time()
+        upd = {"n_particles": n, **({"infer_passes": passes} if passes else {})}
         for seed in range(3):
-            pl = ParticlePlanner(model, base.model_copy(update={"n_particles": n}), torch.Generator().manual_seed(seed))
+            pl = ParticlePlanner(model, base.model_copy(update=upd), torch.Generator().manual_seed(seed))
             for x_hist, pose, reward, nominal, hold, h_hist in problems:
                 plan = pl.plan(x_hist, pose, reward, nominal, hold, h_hist)
                 K = plan.path.shape[0] - 1
@@ -198,11 +206,11 @@ def _quality(args, out, spec, weights, params, planner_spec):
                 sq.append(float(np.mean(np.sum(d * d, axis=1))))
                 cnt += 1
         per = np.sqrt(np.asarray(sq))
-        q = {"particles": n, "plan_ref_rms": float(np.sqrt(np.mean(sq))), "plan_ref_median": float(np.median(per)),
+        q = {"particles": n, "infer_passes": passes or base.infer_passes, "plan_ref_rms": float(np.sqrt(np.mean(sq))), "plan_ref_median": float(np.median(per)),
              "plan_ref_sem": float(np.std(per) / np.sqrt(len(per))), "plans": cnt,
              "cpu_ms_per_plan": 1e3 * (time.process_time() - c0) / max(cnt, 1)}
         out["quality"]["rows"].append(q)
-        print(f"  {n:5d} particles: plan-ref RMS {q['plan_ref_rms']:.4f} m (median per plan {q['plan_ref_median']:.4f}, "
+        print(f"  {n:5d} particles, inference passes {passes or base.infer_passes or 'model R'}: plan-ref RMS {q['plan_ref_rms']:.4f} m (median per plan {q['plan_ref_median']:.4f}, "
               f"s.e. {q['plan_ref_sem']:.4f}) over {cnt} plans, {q['cpu_ms_per_plan']:.1f} CPU-ms/plan")
     out["load_after"] = os.getloadavg()
     if args.out:

@@ -164,3 +164,26 @@ def test_folded_root_motion_is_the_models_own():
         assert torch.equal(folded_root_motion(m)(z), m.root_motion(z))
     u = UnicycleModel()
     assert folded_root_motion(u) == u.root_motion  # models of another structure keep their own
+
+
+def test_inference_passes_of_the_planner_set_the_dish_inference_R():
+    """planner.infer_passes = R of the z_1 inference: the model's own R gives the default plan bit
+    for bit; another R draws z_1 from a different posterior (and costs R passes)."""
+    m = dish_model()
+    cfg = PlannerConfig(n_particles=128, n_infer=32, horizon=20)
+    g = torch.Generator().manual_seed(2)
+    x_hist = torch.randn(6, m.n_x, generator=g) * 0.3 + m.x_mean
+
+    def z1(c: PlannerConfig) -> torch.Tensor:
+        return ParticlePlanner(m, c, torch.Generator().manual_seed(7))._initial_particles(x_hist, None)
+
+    assert torch.equal(z1(cfg), z1(cfg.model_copy(update={"infer_passes": m.cfg.R})))
+    calls = []
+    orig = m.elbo_normalised
+    m.elbo_normalised = lambda *a, **k: calls.append(k.get("R")) or orig(*a, **k)  # type: ignore[method-assign]
+    one = z1(cfg.model_copy(update={"infer_passes": 1}))
+    assert calls == [1] and one.shape == (128, m.n_z) and not torch.equal(one, z1(cfg))
+    # a model with no iterative inference ignores the option
+    u = UnicycleModel()
+    ParticlePlanner(u, PlannerConfig(n_particles=8, horizon=5, infer_passes=1))._initial_particles(
+        torch.zeros(3, u.n_x), None)

@@ -267,12 +267,12 @@ class DishModel(InternalModel):
 
     # ---------------------------------------------------------------- planner interface
     def initial_state(self, x_hist: Tensor, n: int, generator: torch.Generator | None = None,
-                      h_hist: Tensor | None = None) -> Tensor:
+                      h_hist: Tensor | None = None, passes: int | None = None) -> Tensor:
         """n particles of z at the LAST frame of `x_hist` (T, n_x) raw features (oldest first).
 
-        Runs the APIAE inference (R passes) on the last min(T, K) frames with max(n, L)
-        particles and resamples n of the final particles by their weights. `h_hist` (T, n_h) are
-        the commands that were applied (the last one is unused); None means h = 0."""
+        Runs the APIAE inference (R passes, or `passes`) on the last min(T, K) frames with
+        max(n, L) particles and resamples n of the final particles by their weights. `h_hist`
+        (T, n_h) are the commands that were applied (the last one is unused); None means h = 0."""
         dev = self.x_mean.device
         x_hist = torch.as_tensor(x_hist, dtype=torch.float32, device=dev)
         if x_hist.dim() != 2 or x_hist.shape[1] != self.n_x or x_hist.shape[0] < 1:
@@ -294,7 +294,7 @@ class DishModel(InternalModel):
                 logw = logw - torch.logsumexp(logw, 1, keepdim=True)
                 z_last = z.unsqueeze(0)
             else:
-                res = self.elbo_normalised(xn, h, generator, L=L).last
+                res = self.elbo_normalised(xn, h, generator, R=passes, L=L).last
                 z_last, logw = res.z_last, res.logw
             idx = torch.multinomial(logw.exp()[0], int(n), replacement=True, generator=generator)
         return z_last[0, idx].contiguous()

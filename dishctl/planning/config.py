@@ -23,6 +23,7 @@ class PlannerConfig(StrictModel):
 
     n_particles: int = Field(1024, gt=0, description="N_particle: number of particles (paper: 1024).")
     n_infer: int | None = Field(None, gt=0, description="Particles drawn from the model's inference q(z | x_hist), then resampled uniformly up to n_particles (None = n_particles; the DISH inference costs R passes over the window per particle).")
+    infer_passes: int | None = Field(None, gt=0, description="Passes of the DISH inference of z_1 (the APIAE filter's R, R-1 adaptations; None = the model's own R). Models without an iterative inference ignore it.")
     horizon: int = Field(50, gt=0, description="K_plan: planning horizon in model steps of dt (50 x 0.1 s = 5 s); 1 = greedy.")
     iterations: int = Field(1, gt=0, description="Passes of the filter, each around the previous weighted-mean plan (>1 = adaptive path integral).")
     resample: bool = Field(True, description="Resample particles when the effective sample size drops (False = cross-entropy-like weighting only).")

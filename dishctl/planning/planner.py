@@ -32,6 +32,7 @@ particles do not produce NaNs.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -100,6 +101,8 @@ class ParticlePlanner:
         self.generator = generator
         self.dt = float(model.dt)
         self.n_u = int(model.n_u)
+        takes_passes = "passes" in inspect.signature(model.initial_state).parameters
+        self._infer_kw = {"passes": self.cfg.infer_passes} if self.cfg.infer_passes and takes_passes else {}
         # Exploration scale and centre per control dimension (see plan()).
         a_mean, a_std = getattr(model, "a_mean", None), getattr(model, "a_std", None)
         if model.control == "a" and isinstance(a_std, torch.Tensor) and a_std.numel() == self.n_u:
@@ -150,7 +153,9 @@ class ParticlePlanner:
         """z_1^(i) ~ q(. | x_hist) (Alg. 1 line 1): (N, n_state)."""
         N, g = self.cfg.n_particles, self.generator
         n = min(self.cfg.n_infer or N, N)
-        kw = {} if h_hist is None else {"h_hist": torch.as_tensor(np.asarray(h_hist, dtype=np.float32))}
+        kw: dict[str, Any] = dict(self._infer_kw)
+        if h_hist is not None:
+            kw["h_hist"] = torch.as_tensor(np.asarray(h_hist, dtype=np.float32))
         z = self.model.initial_state(x_hist, n, g, **kw).to(self.device)  # (n, n_state)
         if n < N:
             z = z[torch.randint(n, (N,), generator=g, device=self.device)]

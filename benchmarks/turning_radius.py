@@ -67,7 +67,7 @@ def main() -> None:
     ap.add_argument("--commands", type=float, nargs="+", default=[-1.5, -1.0, 1.0, 1.5])
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--body-radius", type=float, default=0.3)
+    ap.add_argument("--body-radius", type=float, default=0.45, help="the maps' body_radius (benchmarks/body_footprint.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()

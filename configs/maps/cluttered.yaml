@@ -6,7 +6,7 @@ bounds: {x_min: -2.0, x_max: 12.0, y_min: -5.0, y_max: 5.0}
 start: {x: 0.0, y: 0.0, yaw_deg: 0.0}
 goal: {x: 10.0, y: 0.5, radius: 0.5}
 time_limit: 40.0
-body_radius: 0.3
+body_radius: 0.45   # the humanoid's reach from its root: see bugtrap.yaml
 obstacles:
   - {type: cylinder, center: [2.5, 0.2], radius: 0.4}
   - {type: cylinder, center: [3.0, -2.2], radius: 0.5}

@@ -68,8 +68,12 @@ class LocallyLinear(nn.Module):
         if self.n_x > self.n_linear:  # large state (sas', shs'): the outer-product form is cheaper
             return x + dt * self(x, y)
         shape = x.shape
-        out = _LocallyLinearStep.apply(x.reshape(-1, self.n_x), y.reshape(-1, self.n_y), self.gate.weight,
-                                       self.gate.bias, self.M.view(self.n_linear, -1), float(dt))
+        args = (x.reshape(-1, self.n_x), y.reshape(-1, self.n_y), self.gate.weight, self.gate.bias,
+                self.M.view(self.n_linear, -1), float(dt))
+        if torch.is_grad_enabled():
+            out = _LocallyLinearStep.apply(*args)
+        else:  # planning / inference: the same kernels without the autograd.Function machinery
+            out = _locally_linear_step(*args)[0]
         return out.view(shape)
 
     def coefficients(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -149,6 +153,17 @@ class _GaussianNLL(torch.autograd.Function):
         return dz, None, dW1, db1, dW2, db2, None, None
 
 
+def _locally_linear_step(z: Tensor, v: Tensor, Wg: Tensor, cg: Tensor, Mv: Tensor,
+                         dt: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The forward of `_LocallyLinearStep`: (z', alpha, phi, C)."""
+    N, n_z = z.shape
+    alpha = torch.softmax(torch.addmm(cg, z, Wg.t()), dim=-1)  # (N, n_m)
+    C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
+    phi = torch.cat([z, torch.ones(N, 1, dtype=z.dtype, device=z.device), v], dim=1)  # (N, P)
+    z_new = torch.bmm(phi.unsqueeze(1), C).view(N, n_z).mul_(dt).add_(z)
+    return z_new, alpha, phi, C
+
+
 class _LocallyLinearStep(torch.autograd.Function):
     """z' = z + dt * sum_p phi_p C_p(z), the Euler step of `LocallyLinear`, fused, for a small state.
 
@@ -160,11 +175,7 @@ class _LocallyLinearStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, z: Tensor, v: Tensor, Wg: Tensor, cg: Tensor, Mv: Tensor, dt: float) -> Tensor:
-        N, n_z = z.shape
-        alpha = torch.softmax(torch.addmm(cg, z, Wg.t()), dim=-1)  # (N, n_m)
-        C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
-        phi = torch.cat([z, torch.ones(N, 1, dtype=z.dtype, device=z.device), v], dim=1)  # (N, P)
-        z_new = torch.bmm(phi.unsqueeze(1), C).view(N, n_z).mul_(dt).add_(z)
+        z_new, alpha, phi, C = _locally_linear_step(z, v, Wg, cg, Mv, dt)
         ctx.dt = dt
         ctx.save_for_backward(z, alpha, phi, C, Wg, Mv)
         return z_new

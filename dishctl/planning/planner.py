@@ -282,7 +282,7 @@ def folded_root_motion(model: InternalModel):
     b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
 
     def root_motion(z: torch.Tensor) -> torch.Tensor:  # (N, n_z) -> (N, 3)
-        hid = torch.addmm(b1, W1, z.t()).tanh()  # (128, N)
+        hid = torch.addmm(b1, W1, z.t()).tanh_()  # (128, N)
         return torch.addmm(b2, w2, hid).t()
 
     probe = torch.zeros(2, W1.shape[1], device=W1.device)

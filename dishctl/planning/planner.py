@@ -234,12 +234,14 @@ class ParticlePlanner:
             if a_k is not None:
                 j = a_k[j]
             J[k] = j
-        Jt = torch.stack(J, 1)  # (N, K)
-        U = torch.stack(us, 1).gather(0, Jt.unsqueeze(2).expand(N, K, self.n_u))  # (N, K, n_u)
+        # row k * N + J[k][n] of the step-major stacks is final particle n's value at step k: one
+        # index_select per history (a gather along dim 0 of (N, K, .) is several times slower)
+        flat = (torch.stack(J, 1) + torch.arange(0, K * N, N, device=dev)).view(-1)  # (N * K,)
+        U = torch.cat(us).index_select(0, flat).view(N, K, self.n_u)  # (N, K, n_u)
         P = torch.empty(N, K + 1, 3, device=dev)  # (N, K+1, 3) planar pose (X, Y, yaw)
         P[:, 0] = pose0
-        P[:, 1:, :2] = torch.stack(xys, 1).gather(0, Jt.unsqueeze(2).expand(N, K, 2))
-        P[:, 1:, 2] = torch.stack(yaws, 1).gather(0, Jt)
+        P[:, 1:, :2] = torch.cat(xys).index_select(0, flat).view(N, K, 2)
+        P[:, 1:, 2] = torch.cat(yaws).index_select(0, flat).view(N, K)
 
         W = torch.softmax(logw, 0)  # (N,) normalised
         u_star = torch.einsum("n,nkj->kj", W, U)  # (K, n_u)

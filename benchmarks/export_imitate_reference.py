@@ -13,17 +13,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import shutil
 from pathlib import Path
 
+from dishctl.rl.card import model_card
 from dishctl.rl.checkpoint import load_checkpoint
 from dishctl.rl.train import read_log
 from dishctl.store import ArtifactKey, ArtifactStore
-
-
-def _fmt(x: float) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
 
 
 def main() -> None:
@@ -44,45 +40,9 @@ def main() -> None:
     key = ArtifactKey(run=args.run, iteration=int(cfg["iteration"]), stage="imitate")
     stage_cfg = {"imitate": {k: v for k, v in cfg.items() if k not in ("total_samples", "max_wall_s")},
                  "env": json.loads(d["env"]["config"]), "init": json.loads(d["init"]).get("init") or args.init}
-    # windowed curve for the card: means over blocks of iterations
+    card = model_card(src, key.id, f"{args.made_by}; exported with benchmarks/export_imitate_reference.py",
+                      init=stage_cfg["init"], extra=Path(args.card_extra).read_text() if args.card_extra else None)
     n_t = int(d["n_tasks"])
-    block = max(1, len(rows) // 12)
-    lines = ["| samples | wall [min] | " + " | ".join(f"return t{t}" for t in range(n_t)) + " | "
-             + " | ".join(f"reward/step t{t}" for t in range(n_t)) + " | "
-             + " | ".join(f"ep. length [s] t{t}" for t in range(n_t)) + " | "
-             + " | ".join(f"eval yaw [deg/s] t{t}" for t in range(n_t)) + " |",
-             "|---" * (2 + 4 * n_t) + "|"]
-    for i in range(0, len(rows), block):
-        b = rows[i:i + block]
-        def m(k):
-            v = [r[k] for r in b if not math.isnan(r[k])]
-            return sum(v) / len(v) if v else float("nan")
-        lines.append(f"| {int(b[-1]['samples'])} | {b[-1]['wall_s'] / 60:.1f} | "
-                     + " | ".join(f"{m(f'return_t{t}'):.1f}" for t in range(n_t)) + " | "
-                     + " | ".join(_fmt(m(f"reward_per_step_t{t}")) for t in range(n_t)) + " | "
-                     + " | ".join(_fmt(m(f"ep_len_s_t{t}")) for t in range(n_t)) + " | "
-                     + " | ".join(_fmt(m(f"eval_yaw_dps_t{t}")) for t in range(n_t)) + " |")
-    card = [
-        f"# imitate reference: {key.id}", "",
-        "Command-conditioned low-level policy pi(a|s,h) (DISH iteration 1, h = w^T onehot(t), "
-        f"w = {d['command_weights']}) trained with multi-task PPO (dishctl.rl) on the DeepMimic humanoid in pybullet, "
-        "tasks 0/1/2 = the walker clips turn_left1 / 0walk_forward / turn_right1.", "",
-        f"- warm start: {stage_cfg['init']} (first layer extended with zero weights for h, walk critic copied per task)",
-        f"- samples: {d['samples']}, iterations: {d['iteration']}, wall time: {d['wall_s'] / 3600:.2f} h "
-        f"on a shared 2-core machine, worker restarts: {d.get('restarts', 0)}",
-        f"- made by: {args.made_by}; exported with benchmarks/export_imitate_reference.py",
-        "- resume: copy latest.pt and train_log.csv into an output folder and run train(..., resume=True) "
-        "with the config in manifest.json (only total_samples may change); warm start: --init " + key.id,
-        "- files: latest.pt (actor, per-task critics, normalisers, optimiser states, RNG state, sample count; "
-        "torch.load(weights_only=True)), train_log.csv (one row per PPO iteration)", "",
-        "## Config (non-default PPO settings)", "", "```json",
-        json.dumps({"ppo": {k: cfg["ppo"][k] for k in ("exploration", "actor_opt", "critic_opt", "h_lr_scale",
-                                                        "critic_warmup_iters", "batch_size", "minibatch_size")},
-                    "sampler": cfg["sampler"], "seed": cfg["seed"]}, indent=1), "```", "",
-        "## Curve (block means of the training log)", "", *lines, "",
-    ]
-    if args.card_extra:
-        card += [Path(args.card_extra).read_text()]
     with store.writer(key, stage_cfg, [], seed=int(cfg["seed"]), force=True) as w:
         shutil.copy2(src / "latest.pt", w.dir / "latest.pt")
         for png in sorted(src.glob("*.png")):  # e.g. the learning curve the card shows
@@ -92,7 +52,7 @@ def main() -> None:
             wr = csv.DictWriter(fo, fieldnames=rd.fieldnames)
             wr.writeheader()
             wr.writerows(r for r in rd if int(float(r["iteration"])) <= int(d["iteration"]))
-        (w.dir / "MODEL_CARD.md").write_text("\n".join(card) + "\n")
+        (w.dir / "MODEL_CARD.md").write_text(card)
         last = rows[-1]
         w.metrics.update(samples=int(d["samples"]), iterations=int(d["iteration"]), wall_s=round(float(d["wall_s"]), 1),
                          **{f"reward_per_step_t{t}": last[f"reward_per_step_t{t}"] for t in range(n_t)})

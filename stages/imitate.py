@@ -118,7 +118,21 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
                                "replan_hz": cp.replan_hz}
     else:
         w.extra["commands"] = {"source": "w^T onehot(task)", "command_weights": list(ic.command_weights)}
-    return [f"log: {w.final / 'train_log.csv'}"]
+    _finish_folder(w, init, w.extra["commands"])
+    return [f"log: {w.final / 'train_log.csv'}", f"card: {w.final / 'MODEL_CARD.md'}"]
+
+
+def _finish_folder(w: StageWriter, init: str | None, commands: dict[str, Any]) -> None:
+    """The artifact keeps latest.pt (all a resume or a warm start reads) and gains its model card;
+    the numbered checkpoints, a safety net while training, would only multiply its size."""
+    from dishctl.rl.card import model_card
+    from dishctl.store import invocation
+
+    for old in w.dir.glob("ckpt_*.pt"):
+        old.unlink()
+    card = model_card(w.dir, w.key.id, f"`{invocation()}`",
+                      init=init, commands=commands)
+    (w.dir / "MODEL_CARD.md").write_text(card)
 
 
 STAGE = Stage(

@@ -18,7 +18,10 @@ def test_imitate_stage_writes_resumable_artifact_and_extends(tmp_path):
     res = imitate.run(cfg, store)
     art = res.artifact
     assert art.id == "t/iter-1/imitate" and art.metrics["samples"] == 2048
-    assert {"latest.pt", "train_log.csv"} <= set(art.manifest["files"])
+    assert {"latest.pt", "train_log.csv", "MODEL_CARD.md"} <= set(art.manifest["files"])
+    assert not [f for f in art.manifest["files"] if f.startswith("ckpt_")]  # numbered checkpoints dropped
+    card = (art.path / "MODEL_CARD.md").read_text()
+    assert "# imitate: t/iter-1/imitate" in card and "samples: 2,048" in card and "| 2048 |" in card
     assert imitate.run(cfg, store).up_to_date
     # more samples: the same run continues from its checkpoint instead of starting over
     cfg2 = cfg.model_copy(update={"imitate": toy_config(total_samples=4096)})
@@ -72,3 +75,23 @@ def test_extending_a_frozen_run_needs_force_and_keeps_the_old_one(tmp_path):
     kept = store.root / res.artifact.manifest["extra"]["replaced"]["kept_at"]
     assert (kept / "manifest.json").read_bytes() == manifest
     assert "extended from 1024 to 2048" in res.artifact.manifest["extra"]["replaced"]["why"]
+
+
+def test_a_finished_imitate_artifact_keeps_latest_only_and_has_a_card(tmp_path, monkeypatch):
+    from dishctl.rl import train as train_mod
+
+    seen = []
+    orig = train_mod._save
+
+    def spy(out, *a, **k):  # the numbered checkpoints exist while training
+        orig(out, *a, **k)
+        seen.extend(p.name for p in out.glob("ckpt_*.pt"))
+
+    monkeypatch.setattr(train_mod, "_save", spy)
+    store = ArtifactStore(tmp_path / "artifacts")
+    cfg = RunConfig(run="c", seed=3, imitate=toy_config(total_samples=3072, checkpoint_every=1))
+    art = imitate.run(cfg, store).artifact
+    assert "ckpt_000002.pt" in seen
+    assert not list(art.path.glob("ckpt_*.pt")) and (art.path / "latest.pt").is_file()
+    card = (art.path / "MODEL_CARD.md").read_text()
+    assert "iterations: 3" in card and "- made by: `" in card

@@ -25,33 +25,24 @@ sys.path.insert(0, str(REPO))
 
 VARIANTS: dict[str, tuple[str, dict]] = {
     "base": ("the profile (1024 particles, noise 1, 4 Hz, 1 pass)", {}),
-    "noise0.5": ("exploration noise 0.5 (in h units) around the warm start", {"planner": {"noise_scale": 0.5}}),
-    "iters2": ("two filter passes, the second around the first's plan", {"planner": {"iterations": 2}}),
-    "hz2": ("replanning at 2 Hz", {"controller": {"replan_hz": 2.0}}),
+    "noise0.5": ("exploration noise 0.5 (in h units) around the warm start", {"planner.noise_scale": 0.5}),
+    "iters2": ("two filter passes, the second around the first's plan", {"planner.iterations": 2}),
+    "hz2": ("replanning at 2 Hz", {"controller.replan_hz": 2.0}),
 }
-
-
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(a.get(k, {}), v) if isinstance(v, dict) else v
-    return out
 
 
 def run(variant: str, map_name: str, iteration: int, episodes: int, seed: int, config: str) -> dict:
     import torch
 
     from dishctl.config import load_run_config
-    from dishctl.planning.config import NavigateConfig
+    from dishctl.configio import override
     from dishctl.planning.maps import load_map
     from dishctl.planning.navigate import humanoid_navigation, summarise
     from dishctl.store import ArtifactStore
     from stages._inputs import load_internal_model, make_env, policy_act
 
     cfg = load_run_config(config)
-    nav = cfg.navigate.model_dump(mode="json")
-    nav = _merge(nav, {"map": map_name, "episodes": episodes, "seed": seed, **VARIANTS[variant][1]})
-    nc = NavigateConfig.model_validate(nav)
+    nc = override(cfg.navigate, {"map": map_name, "episodes": episodes, "seed": seed, **VARIANTS[variant][1]})
     torch.set_num_threads(nc.num_threads)
     store = ArtifactStore(REPO / "artifacts")
     spec = load_map(map_name)

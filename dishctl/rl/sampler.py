@@ -202,7 +202,9 @@ class RolloutWorker:
         """Another task for env e inside its episode (h = w^T onehot(t'))."""
         keep = [i for i, t in enumerate(self.tasks) if t != int(self.task[e])]
         w = None if self.task_weights is None else self.task_weights[keep]
-        t = self._draw_task([self.tasks[i] for i in keep], w if w is None or w.sum() > 0 else None)
+        if w is not None and w.sum() <= 0:  # the other tasks all weigh 0: any of them
+            w = None
+        t = self._draw_task([self.tasks[i] for i in keep], w)
         h = np.array([self.w[t]])
         self.envs[e].switch_task(t, h)
         if self.commander is not None:  # plan for the new task's reference at once

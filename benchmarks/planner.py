@@ -62,6 +62,8 @@ class GivenParticles(torch.nn.Module):
         # what the planner's folded root-motion decoder reads (planner.folded_root_motion), so the
         # pf rows plan with the planner's own use of the model, as they do on a DishModel
         self.gen = model.gen
+        self.dyn = model.dyn  # and its dynamics (planner.folded_dish_dynamics)
+        self.noise_dt = model.noise_dt
         for k in ("rm_index", "rm_sign", "x_mean", "x_std"):
             self.__dict__[k] = getattr(model, k)
 

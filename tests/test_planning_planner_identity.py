@@ -13,7 +13,7 @@ from dishctl.latent.io import ModelMeta
 from dishctl.planning.analytic import UnicycleModel
 from dishctl.planning.config import PlannerConfig
 from dishctl.planning.maps import load_map
-from dishctl.planning.planner import ParticlePlanner, Plan, folded_root_motion, systematic_resample
+from dishctl.planning.planner import ParticlePlanner, Plan, folded_dish_dynamics, folded_root_motion, systematic_resample
 from dishctl.planning.rewards import TrackingReward, navigation_reward
 from dishctl.sim.features import n_features, root_motion_index, root_motion_sign
 
@@ -187,3 +187,24 @@ def test_inference_passes_of_the_planner_set_the_dish_inference_R():
     u = UnicycleModel()
     ParticlePlanner(u, PlannerConfig(n_particles=8, horizon=5, infer_passes=1))._initial_particles(
         torch.zeros(3, u.n_x), None)
+
+
+def test_augmented_dish_dynamics_are_the_models_own():
+    """The planner's fast path for DISH (state [z, 1], biases inside the GEMMs) is taken for a
+    DishModel, so the plans above went through it, and it reproduces step and root_motion bit for bit,
+    with and without the model's own noise; other models get None (their own methods)."""
+    m = dish_model()
+    g = torch.Generator().manual_seed(2)
+    z = torch.randn(500, m.n_state, generator=g)
+    u = torch.randn(500, m.n_u, generator=g)
+    dw = torch.randn(500, m.n_noise, generator=g)
+    za = torch.cat([z, torch.ones(500, 1)], 1)
+    with torch.inference_mode():
+        fast = folded_dish_dynamics(m)
+        assert fast is not None
+        step, root_motion = fast
+        for noise in (None, dw):
+            out = step(za, u, noise)
+            assert torch.equal(out[:, :-1], m.step(z, u, noise)) and bool((out[:, -1] == 1).all())
+        assert torch.equal(root_motion(za), m.root_motion(z))
+        assert folded_dish_dynamics(UnicycleModel()) is None

@@ -164,7 +164,12 @@ class ParticlePlanner:
     def _one_pass(self, z, pose, reward, u_nom, hold: int) -> Plan:
         cfg, K, N, dt, dev, g = self.cfg, self.cfg.horizon, self.cfg.n_particles, self.dt, self.device, self.generator
         model = self.model
-        root_motion = folded_root_motion(model)
+        fast = folded_dish_dynamics(model)
+        if fast is not None:  # the state carries a trailing 1 (the biases ride in the GEMMs)
+            step, root_motion = fast
+            z = torch.cat([z, torch.ones(z.shape[0], 1, dtype=z.dtype, device=z.device)], 1)
+        else:
+            step, root_motion = model.step, folded_root_motion(model)
 
         # Per-step values in the particle order of their step, and the resampling ancestors:
         # the whole histories are gathered along the lineages once at the end (O(K N)) instead of
@@ -194,7 +199,7 @@ class ParticlePlanner:
             if clamp:
                 u.clamp_(lo, hi)
             dw = torch.randn(N, model.n_noise, generator=g, device=dev) if draw_model_noise else None
-            z = model.step(z, u, dw)
+            z = step(z, u, dw)
             m = root_motion(z)  # (N, 3): v_fwd, v_left, yaw_rate
             v_fwd, v_left, yaw_rate = m.unbind(1)
             yaw = torch.add(yaw, yaw_rate, alpha=dt)
@@ -291,3 +296,53 @@ def folded_root_motion(model: InternalModel):
     if not torch.equal(root_motion(probe), model.root_motion(probe)):
         return model.root_motion
     return root_motion
+
+
+def folded_dish_dynamics(model: InternalModel):
+    """(step, root_motion) of a DISH model on an augmented state [z, 1] (N, n_z + 1), with the
+    same values as `model.step` / `model.root_motion` on z, bit for bit, or None for any other model.
+
+    The two small GEMMs of a step whose bias broadcasts over the particles (the gate logits
+    Wg z + cg and the decoder's hidden layer W1 z + b1) are `addmm`s that first copy the bias into
+    every column of the output; with the trailing 1 the bias is one more column of the weight and
+    each is a plain `mm` (the same sum of products, the bias added last: checked on the first call,
+    with the fallback when a BLAS orders it otherwise). The 1 is also the 1 of the dynamics'
+    features phi = [z, 1, v]."""
+    dyn: Any = getattr(model, "dyn", None)
+    gen: Any = getattr(model, "gen", None)
+    names = ("rm_index", "rm_sign", "x_mean", "x_std")
+    if (getattr(model, "kind", None) != "dish" or not hasattr(dyn, "gate") or not hasattr(dyn, "M")
+            or not (hasattr(gen, "l1") and hasattr(gen, "l2")) or dyn.n_x > dyn.n_linear
+            or not all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
+        return None
+    n_z, dt, noise_dt = int(dyn.n_x), float(model.dt), float(getattr(model, "noise_dt", model.dt))
+    Wg = torch.cat([dyn.gate.weight, dyn.gate.bias[:, None]], 1).t().contiguous()  # (n_z + 1, n_m)
+    Mv = dyn.M.view(dyn.n_linear, -1)  # (n_m, P * n_z), P = n_z + 1 + n_v
+    idx, rm_sign, x_mean, x_std = (cast(torch.Tensor, getattr(model, n)) for n in names)
+    scale = x_std[idx] * rm_sign
+    W1 = torch.cat([gen.l1.weight, gen.l1.bias[:, None]], 1).contiguous()  # (128, n_z + 1)
+    w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
+    b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
+
+    def step(za: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        v = u if noise is None else u + noise / math.sqrt(noise_dt)
+        N = za.shape[0]
+        alpha = torch.softmax(torch.mm(za, Wg), dim=-1)  # (N, n_m)
+        C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)
+        phi = torch.cat([za, v], 1)  # [z, 1, v]
+        out = torch.empty_like(za)
+        out[:, n_z] = 1.0
+        dz = torch.bmm(phi.unsqueeze(1), C).view(N, n_z).mul_(dt)
+        torch.add(dz, za[:, :n_z], out=out[:, :n_z])
+        return out
+
+    def root_motion(za: torch.Tensor) -> torch.Tensor:  # (N, n_z + 1) -> (N, 3)
+        hid = torch.mm(W1, za.t()).tanh_()  # (128, N)
+        return torch.addmm(b2, w2, hid).t()
+
+    probe = torch.randn(64, n_z, generator=torch.Generator(device=W1.device).manual_seed(0), device=W1.device)
+    probe_a = torch.cat([probe, torch.ones(64, 1, device=W1.device)], 1)
+    u = torch.linspace(-1.5, 1.5, 64, device=W1.device)[:, None].expand(64, int(model.n_u)).contiguous()
+    same = (torch.equal(step(probe_a, u)[:, :n_z], model.step(probe, u)) and torch.equal(step(probe_a, u)[:, n_z], probe_a[:, n_z])
+            and torch.equal(root_motion(probe_a), model.root_motion(probe)))
+    return (step, root_motion) if same else None

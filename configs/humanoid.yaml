@@ -29,6 +29,9 @@ imitate:
   # artifacts/reference/iter-1/imitate/MODEL_CARD.md kept both and rejected noise 0.05 + a
   # KL-adaptive step and command switching in training (the policy survives switching without it).
   root_rot_fail_deg: 90
+  # the right-turn task drawn half the time (ablation E of artifacts/reference/README.md: the weak
+  # task learns to turn like its clip at no cost to the others)
+  task_weights: [1, 1, 2]
   eval_every: 10
   ppo:
     exploration: {noise_beg: 0.02, noise_end: 0.02, rate_beg: 1.0, rate_end: 0.2}
@@ -38,7 +41,9 @@ imitate:
   sampler: {backend: local, n_workers: 2, envs_per_worker: 2}
 
 fit_latent:
-  apiae: {n_z: 3, n_h: 1, dt: 0.1, n_linear: 16, gen_hidden: 128, rnn_hidden: 8}
+  # noise_dt 1 (the paper's discrete prior: h and the noise on one scale) and no resampling in
+  # the APIAE filter: with either missing the prior ignores h (artifacts/reference/README.md)
+  apiae: {n_z: 3, n_h: 1, dt: 0.1, n_linear: 16, gen_hidden: 128, rnn_hidden: 8, noise_dt: 1, resample: false}
   epochs: 3000
   lr: 0.001
   # fitted to convergence: evaluate every 2 epochs (a DISH epoch of the reference rollouts is
@@ -60,6 +65,11 @@ evaluate:
 navigate:
   planner: {n_particles: 1024, horizon: 50, u_bound: 1.5}
   controller: {replan_hz: 4.0}
+
+# h inside iteration-2 sampling: 128 particles, one inference pass (plan quality unchanged,
+# benchmarks/planner_sampling.py: 1.441 m at 128x1 against 1.419 at 128x4, s.e. 0.033)
+command_planner:
+  planner: {n_particles: 128, n_infer: 32, u_bound: 1.5, n_paths_kept: 0, infer_passes: 1}
 
 pipeline:
   models: [dish, sas, shs, zaz]

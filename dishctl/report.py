@@ -125,12 +125,19 @@ class Report:
         """Inputs whose current artifact differs from the version this one was made from."""
         out = []
         for inp in art.manifest.get("inputs", []):
-            cur = self.arts.get(inp["id"])
+            cur = self.arts.get(inp["id"]) or self._other_run(inp["id"])
             if cur is None:
                 out.append(f"{inp['id']} (no longer present)")
             elif cur.digest != inp["digest"]:
                 out.append(f"{inp['id']} (made from {inp['digest'][:12]}, now {cur.digest[:12]})")
         return out
+
+    def _other_run(self, aid: str) -> Artifact | None:
+        """An input from another run (a warm start such as `fresh-nd1/...`), if it is still there."""
+        try:
+            return self.store.get(aid, check=False)
+        except ArtifactError:
+            return None
 
     # -- sections ---------------------------------------------------------------------------------
     def policy(self) -> list[str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -167,3 +168,20 @@ def test_h5_schema_check(tmp_path):
         with pytest.raises(SchemaError, match="expected 'model'"):
             check_h5_schema(f, "model", 9, str(p))
         assert check_h5_schema(f, "rollouts", 7, str(p)) == 7
+
+
+def test_report_lineage_finds_an_input_of_another_run(tmp_path):
+    """A warm start from another run (e.g. `fresh-nd1/...` feeding `reference/...`) is current in
+    the report's lineage while it is there, and 'no longer present' once it is gone."""
+    from dishctl.report import Report
+
+    store = ArtifactStore(tmp_path)
+    with store.writer(ArtifactKey(run="other", iteration=1, stage="fit-latent", variant="dish"), {"a": 1}) as w:
+        (w.dir / "model.pt").write_bytes(b"w")
+    src = store.get("other/iter-1/fit-latent-dish")
+    with store.writer(ArtifactKey(run="main", iteration=1, stage="fit-latent", variant="dish"), {"a": 2}, [src]) as w:
+        (w.dir / "model.pt").write_bytes(b"v")
+    art = store.get("main/iter-1/fit-latent-dish")
+    assert Report(store, "main").stale_inputs(art) == []
+    shutil.rmtree(src.path)
+    assert Report(store, "main").stale_inputs(art) == ["other/iter-1/fit-latent-dish (no longer present)"]

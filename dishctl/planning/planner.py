@@ -269,6 +269,21 @@ class ParticlePlanner:
         )
 
 
+def _folded_decoder(model: InternalModel) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """(W1, b1, w2, b2) of the root-motion decoder hidden = tanh(W1 z + b1), motion = w2 hidden + b2,
+    with the decoder rows, feature de-normalisation and signs folded into (w2, b2); None for a model
+    without that structure (`gen.l1`, `gen.l2`, `rm_index`, `rm_sign`, `x_mean`, `x_std`)."""
+    gen: Any = getattr(model, "gen", None)  # the decoder module, whatever its class (checked below)
+    names = ("rm_index", "rm_sign", "x_mean", "x_std")
+    if not (hasattr(gen, "l1") and hasattr(gen, "l2") and all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
+        return None
+    idx, rm_sign, x_mean, x_std = (cast(torch.Tensor, getattr(model, n)) for n in names)  # Tensors: checked above
+    scale = x_std[idx] * rm_sign  # (3,)
+    w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
+    b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
+    return gen.l1.weight, gen.l1.bias[:, None], w2, b2
+
+
 def folded_root_motion(model: InternalModel):
     """`model.root_motion` as a function, with the per-call constant work done once per plan.
 
@@ -278,15 +293,10 @@ def folded_root_motion(model: InternalModel):
     structure (`gen.l1`, `gen.l2`, `rm_index`, `rm_sign`, `x_mean`, `x_std`) the map is built
     here once and the same operations run per step, so the values are the model's own
     (checked on the first call; any other model keeps its own `root_motion`)."""
-    gen: Any = getattr(model, "gen", None)  # the decoder module, whatever its class (checked below)
-    names = ("rm_index", "rm_sign", "x_mean", "x_std")
-    if not (hasattr(gen, "l1") and hasattr(gen, "l2") and all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
+    dec = _folded_decoder(model)
+    if dec is None:
         return model.root_motion
-    idx, rm_sign, x_mean, x_std = (cast(torch.Tensor, getattr(model, n)) for n in names)  # Tensors: checked above
-    scale = x_std[idx] * rm_sign  # (3,)
-    W1, b1 = gen.l1.weight, gen.l1.bias[:, None]
-    w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
-    b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
+    W1, b1, w2, b2 = dec
 
     def root_motion(z: torch.Tensor) -> torch.Tensor:  # (N, n_z) -> (N, 3)
         hid = torch.addmm(b1, W1, z.t()).tanh_()  # (128, N)
@@ -309,20 +319,15 @@ def folded_dish_dynamics(model: InternalModel):
     with the fallback when a BLAS orders it otherwise). The 1 is also the 1 of the dynamics'
     features phi = [z, 1, v]."""
     dyn: Any = getattr(model, "dyn", None)
-    gen: Any = getattr(model, "gen", None)
-    names = ("rm_index", "rm_sign", "x_mean", "x_std")
-    if (getattr(model, "kind", None) != "dish" or not hasattr(dyn, "gate") or not hasattr(dyn, "M")
-            or not (hasattr(gen, "l1") and hasattr(gen, "l2")) or dyn.n_x > dyn.n_linear
-            or not all(isinstance(getattr(model, n, None), torch.Tensor) for n in names)):
+    dec = _folded_decoder(model)
+    if (getattr(model, "kind", None) != "dish" or dec is None or not hasattr(dyn, "gate") or not hasattr(dyn, "M")
+            or dyn.n_x > dyn.n_linear):
         return None
     n_z, dt, noise_dt = int(dyn.n_x), float(model.dt), float(getattr(model, "noise_dt", model.dt))
     Wg = torch.cat([dyn.gate.weight, dyn.gate.bias[:, None]], 1).t().contiguous()  # (n_z + 1, n_m)
     Mv = dyn.M.view(dyn.n_linear, -1)  # (n_m, P * n_z), P = n_z + 1 + n_v
-    idx, rm_sign, x_mean, x_std = (cast(torch.Tensor, getattr(model, n)) for n in names)
-    scale = x_std[idx] * rm_sign
-    W1 = torch.cat([gen.l1.weight, gen.l1.bias[:, None]], 1).contiguous()  # (128, n_z + 1)
-    w2 = gen.l2.weight[idx] * scale[:, None]  # (3, 128)
-    b2 = (gen.l2.bias[idx] * scale + x_mean[idx] * rm_sign)[:, None]  # (3, 1)
+    W1, b1, w2, b2 = dec
+    W1 = torch.cat([W1, b1], 1).contiguous()  # (128, n_z + 1)
 
     def step(za: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
         v = u if noise is None else u + noise / math.sqrt(noise_dt)
@@ -343,6 +348,7 @@ def folded_dish_dynamics(model: InternalModel):
     probe = torch.randn(64, n_z, generator=torch.Generator(device=W1.device).manual_seed(0), device=W1.device)
     probe_a = torch.cat([probe, torch.ones(64, 1, device=W1.device)], 1)
     u = torch.linspace(-1.5, 1.5, 64, device=W1.device)[:, None].expand(64, int(model.n_u)).contiguous()
-    same = (torch.equal(step(probe_a, u)[:, :n_z], model.step(probe, u)) and torch.equal(step(probe_a, u)[:, n_z], probe_a[:, n_z])
+    out = step(probe_a, u)
+    same = (torch.equal(out[:, :n_z], model.step(probe, u)) and bool((out[:, n_z] == 1).all())
             and torch.equal(root_motion(probe_a), model.root_motion(probe)))
     return (step, root_motion) if same else None

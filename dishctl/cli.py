@@ -189,9 +189,15 @@ def _store(cfg_or_root: Any):
     return ArtifactStore(root, lock_wait_s=float(os.environ.get("DISHCTL_LOCK_WAIT_S", "0") or 0))
 
 
-def _store_at(root: Optional[Path], config: Optional[Path]):
-    """The store at --artifacts, or at the config's artifact_root."""
-    return _store(root if root is not None else _root_from_config(config))
+def _store_at(root: Optional[Path], config: Optional[Path], must_exist: bool = True):
+    """The store at --artifacts, or at the config's artifact_root (which must exist: listing or
+    verifying a mistyped root would otherwise report an empty store and exit 0)."""
+    store = _store(root if root is not None else _root_from_config(config))
+    if must_exist and not store.root.is_dir():
+        from dishctl.errors import ArtifactError
+
+        raise ArtifactError(f"artifact root {store.root}: no such folder (--artifacts, or the config's artifact_root)")
+    return store
 
 
 class RichProgress:
@@ -485,6 +491,30 @@ def artifacts_gc(
             out.print(f"{'would delete' if dry_run else 'deleted'}: {p} ({n / 1e6:.1f} MB)", highlight=False)
         total = sum(n for _, n in gone) / 1e6
         out.print(f"{len(gone)} replaced artifacts, {total:.1f} MB{' (dry run)' if dry_run else ' freed'}")
+
+    _guard(go)
+
+
+@artifacts_app.command("restore")
+def artifacts_restore(
+    artifact_id: str = typer.Argument(..., help="Artifact id <run>/iter-<l>/<stage>[-variant] to put back."),
+    copy: Optional[str] = typer.Option(None, "--copy", help="Folder name of the kept copy under .replaced/ "
+                                       "(default: the newest)."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Put a replaced artifact back from <run>/iter-<l>/.replaced/; the one in place is kept there in turn."""
+
+    def go():
+        store = _store_at(root, config)
+        final, aside = store.restore(artifact_id, copy)
+        out.print(f"restored {artifact_id} from the kept copy" + (f"; the one it replaced is kept at {aside}" if aside else ""),
+                  highlight=False)
+        problems = store.problems(store.get(artifact_id, check=False))
+        if problems:
+            raise_bad = "; ".join(problems)
+            from dishctl.errors import ArtifactError
+
+            raise ArtifactError(f"restored {artifact_id}, but it does not verify: {raise_bad}")
 
     _guard(go)
 

@@ -18,6 +18,11 @@ class ArtifactError(DishError):
     """An artifact does not exist, is incomplete, corrupt, or of the wrong kind."""
 
 
+class UpToDateError(ArtifactError):
+    """The artifact a writer was about to make exists and is up to date (e.g. another process made it
+    while this one waited for its lock): reuse it."""
+
+
 class SchemaError(DishError):
     """A data file has an unknown / newer schema version or a wrong layout."""
 

@@ -99,10 +99,11 @@ MODELS = Registry("internal model", [
 ])
 
 # Planners of `navigate --planner`: how a `PlannerConfig` is turned into the planner that runs.
+PARTICLE, GREEDY = "particle", "greedy"
 PLANNERS = Registry("planner", [
-    Entry("particle", "Algorithm 1 with the full horizon", "dishctl.planning.navigate:particle_planner",
+    Entry(PARTICLE, "Algorithm 1 with the full horizon", "dishctl.planning.navigate:particle_planner",
           aliases=("pf",)),
-    Entry("greedy", "one-step horizon, the no-planning baseline", "dishctl.planning.navigate:greedy_planner"),
+    Entry(GREEDY, "one-step horizon, the no-planning baseline", "dishctl.planning.navigate:greedy_planner"),
 ])
 
 # The trajectory-following tasks t (one-hot index into the env's clips: left, straight, right).

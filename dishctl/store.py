@@ -49,7 +49,7 @@ from pydantic import BaseModel
 
 from dishctl import __version__
 from dishctl.configio import canonical_json, config_hash
-from dishctl.errors import ArtifactError, DataError, DishError, SchemaError
+from dishctl.errors import ArtifactError, DataError, DishError, SchemaError, UpToDateError
 
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1
@@ -135,6 +135,14 @@ class Artifact:
         if name not in self.manifest.get("files", {}) or not p.is_file():
             raise ArtifactError(f"artifact {self.id}: has no payload file {name!r}")
         return p
+
+
+def _split_id(aid: str) -> tuple[str, str, str]:
+    """(run, 'iter-<l>', name) of an artifact id '<run>/iter-<l>/<name>'."""
+    parts = aid.strip("/").split("/")
+    if len(parts) != 3 or not parts[1].startswith("iter-") or not parts[1][5:].isdigit():
+        raise ArtifactError(f"artifact id {aid!r}: expected <run>/iter-<l>/<stage>[-variant]")
+    return parts[0], parts[1], parts[2]
 
 
 def _stamp() -> str:
@@ -320,7 +328,7 @@ class StageWriter:
                 # A finished artifact made from this very config and these inputs is never redone
                 # without --force (or a stage's stated reason, such as extending it); a stale one
                 # (config or inputs changed) is rebuilt, as `dvc repro` does, and the old one is kept aside.
-                raise ArtifactError(f"artifact {self.key.id} already exists and is up to date; pass --force to redo it")
+                raise UpToDateError(f"artifact {self.key.id} already exists and is up to date; pass --force to redo it")
             why = why or "--force"
             if self.store.is_frozen(self.key.run) and not self.force:
                 raise ArtifactError(
@@ -488,7 +496,7 @@ class ArtifactStore:
             raise ArtifactError(f"run {run!r} not found under {self.root}")
         if frozen:
             p.write_text("Finished artifacts of this run are not replaced without --force "
-                         "(`dishctl artifacts unfreeze` removes this file).\n")
+                         f"(`dishctl artifacts freeze {run} --undo` removes this file).\n")
         else:
             p.unlink(missing_ok=True)
 
@@ -728,6 +736,39 @@ class ArtifactStore:
                 out += sorted(p for p in (it / _REPLACED).glob("*") if p.is_dir()) if (it / _REPLACED).is_dir() else []
                 out += sorted(p for p in it.glob(".trash-*") if p.is_dir())
         return out
+
+    def kept_copies(self, aid: str) -> List[Path]:
+        """The replaced copies of artifact `aid` kept under `.replaced/`, oldest first."""
+        run, it, name = _split_id(aid)
+        d = self.root / run / it / _REPLACED
+        return sorted((p for p in d.glob(f"{name}-*") if p.is_dir() and p.name[len(name) + 1:][:1].isdigit()),
+                      key=lambda p: p.name) if d.is_dir() else []
+
+    def restore(self, aid: str, copy: str | None = None) -> tuple[Path, Path | None]:
+        """Put a replaced copy of `aid` back in place (the newest, or the one whose folder name is
+        `copy`); the artifact now in place, if any, is moved to `.replaced/` in turn (nothing is
+        deleted). Returns (restored folder, where the displaced one went). Takes the artifact's lock."""
+        run, it, name = _split_id(aid)
+        kept = self.kept_copies(aid)
+        if copy is not None:
+            kept = [p for p in kept if p.name == copy]
+        if not kept:
+            raise ArtifactError(f"artifact {aid}: no replaced copy kept under {self.root / run / it / _REPLACED}"
+                                + (f" named {copy!r}" if copy else ""))
+        src = kept[-1]
+        if not (src / MANIFEST).is_file():
+            raise ArtifactError(f"{src}: not a finished artifact (no {MANIFEST})")
+        fd = self._lock(ArtifactKey(run, int(it[5:]), name))
+        try:
+            final = self.root / run / it / name
+            aside = None
+            if final.exists():
+                aside = final.parent / _REPLACED / f"{name}-{_stamp()}"
+                os.replace(final, aside)
+            os.replace(src, final)
+        finally:
+            os.close(fd)
+        return final, aside
 
     def gc(self, dry_run: bool = False) -> List[tuple[Path, int]]:
         """Delete the replaced artifacts kept aside; returns (folder, bytes) of each."""

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 from dishctl.config import RunConfig
-from dishctl.errors import ArtifactError, NotBuiltError
+from dishctl.errors import ArtifactError, NotBuiltError, UpToDateError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter, register_make_command
 
 ProgressFn = Callable[..., None]
@@ -273,8 +273,15 @@ def run_stage(stage: Stage, cfg: RunConfig, store: ArtifactStore, *, iteration: 
             return StageResult(done, up_to_date=True, summary={"lines": stage.reused(ctx, done)})
         why = "--force"
     key = stage.key(cfg, iteration, ctx.opts)
-    with store.writer(key, prep.config, prep.inputs, seed=ctx.seed, force=force, replace_because=replace_because) as w:
-        lines = stage.body(ctx, w)
+    try:
+        with store.writer(key, prep.config, prep.inputs, seed=ctx.seed, force=force, replace_because=replace_because) as w:
+            lines = stage.body(ctx, w)
+    except UpToDateError:
+        # another writer finished this very artifact while this one waited for the lock: reuse it
+        done, _ = status(ctx, prep)
+        if done is None or not stage.finished(ctx, done):
+            raise
+        return StageResult(done, up_to_date=True, summary={"lines": stage.reused(ctx, done)})
     assert w.artifact is not None
     return StageResult(w.artifact, summary={"lines": lines}, why=why)
 

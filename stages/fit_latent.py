@@ -52,10 +52,16 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
     return needs
 
 
+# Fields added after the shipped reference fits were made, with the defaults those fits behaved as:
+# hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
+_HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective"}
+
+
 def _prepare(ctx: Ctx) -> Prepared:
     fc = override(ctx.cfg.fit_latent, {"model": _model(ctx.opts), "seed": ctx.seed, "device": ctx.device}, "fit_latent")
     ctx.state["fit"] = fc
-    config: dict[str, Any] = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds"}),
+    unset = {k for k, v in _HASHED_WHEN_SET.items() if getattr(fc, k) == v}
+    config: dict[str, Any] = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds", *unset}),
               "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
     config["fit_latent"]["epochs"] = fc.epochs
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
@@ -77,16 +83,16 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     if len(held) == 0:
         held = train
     init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
+    held_eps = sorted(set(held.episode.tolist()))
+    episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
     with tensorboard_scalars(w, ctx.progress, "epoch", TB_GROUPS, strip_prefix=True) as scalars:
         res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init,
-                  scalars=scalars)
+                  scalars=scalars, episodes=episodes if fc.open_loop_every is not None else None)
     res.model.save(w.dir / MODEL_FILE)
     write_curve_csv(res.curve, w.dir / "curve.csv")
     plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")
-    held_eps = sorted(set(held.episode.tolist()))
-    episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
     h_max = float(roll.manifest.get("config", {}).get("collect", {}).get("commands", {}).get("h_max", 1.5))
-    quality = quality_report(res.model, episodes, fc.apiae.K, fc.gait_hz, seed=fc.seed,
+    quality = quality_report(res.model, episodes, fc.open_loop_history or fc.apiae.K, fc.gait_hz, seed=fc.seed,
                              figure=w.dir / "latent.png", h_range=h_max, n_particles=fc.quality_particles,
                              title=f"{model}: held-out latent trajectories ({len(episodes)} episodes)")
     yaw = plot_rollouts(res.model, held, w.dir / "rollouts.png", fc.plot_h, seconds=fc.plot_seconds,
@@ -152,7 +158,8 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
         "",
         f"- data: feature set `{ws.meta.feature_set}` (n_x = {ws.meta.n_x}), {m['train_windows']} training / "
         f"{m['held_windows']} held-out windows of K = {ws.K} steps at dt = {ws.dt} s (held-out = whole episodes)",
-        f"- training: {m['epochs']} epochs (stopped by {m['stopped']}; best held-out objective at epoch "
+        f"- training: {m['epochs']} epochs (stopped by {m['stopped']}; best held-out "
+        f"{'objective' if fc.select_on == 'objective' else 'open-loop root error at 5 s'} at epoch "
         f"{m['best_epoch']}, whose weights these are), batch {fc.batch_size}, Adam lr {fc.lr} "
         f"({fc.lr_schedule} schedule, final {m['lr_final']:.2g}), early stopping after {fc.early_stop_patience} "
         f"evaluations without a {fc.early_stop_min_delta:g} relative improvement, median "

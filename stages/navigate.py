@@ -15,7 +15,7 @@ from typing import Any
 from dishctl.config import RunConfig
 from dishctl.configio import override
 from dishctl.planning.config import NavigateConfig
-from dishctl.registry import DISH, MODELS, PLANNERS
+from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
 from stages._inputs import load_internal_model, make_env, policy_act, policy_need
@@ -107,7 +107,7 @@ STAGE = Stage(
     key=_key, inputs=_inputs, prepare=_prepare, body=_body, seed_name=lambda o: "navigate",
     options=(
         Option("map_name", "--map", "bugtrap", "Map YAML; bare names resolve against configs/maps/."),
-        Option("planner", "--planner", "particle", "Planner: " + PLANNERS.help() + "."),
+        Option("planner", "--planner", PARTICLE, "Planner: " + PLANNERS.help() + "."),
         Option("model", "--model", DISH, "Internal model to plan with: " + MODELS.choices() + "."),
         Option("video", "--video", None, "Also render an mp4 with pybullet's camera.", Path),
         Option("policy", "--policy", help="Policy: an imitate artifact id or deepmimic:<name> (default: this iteration's)."),

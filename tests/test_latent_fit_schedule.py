@@ -89,3 +89,29 @@ def test_a_warm_start_keeps_the_weights_but_fits_under_this_configs_objective(da
         assert torch.allclose(a, b, atol=1e-6), k  # lr ~ 0: the weights are the given model's
     with pytest.raises(DataError, match="architecture differs"):
         fit(train, held, _cfg(epochs=1, apiae=APIAEConfig(K=6, L=8, R=2, gen_hidden=64)), model=first.model)
+
+
+def test_selection_on_the_open_loop_root_error_keeps_the_weights_that_predict_best(data):
+    """`select_on: root_err_5s`: the open-loop root error is in the curve at every N-th evaluation,
+    the kept weights are those of the evaluation where it was lowest (not those of the best ELBO),
+    and early stopping counts only those evaluations; the lr schedule still follows the ELBO."""
+    from dishctl.latent.synthetic import episode_sequences
+    from dishctl.latent.train import open_loop_row
+
+    train, held = data
+    eps = episode_sequences(SyntheticSystem(n_x=8, seed=1), n=3, T=70)
+    cfg = _cfg(epochs=8, open_loop_every=2, select_on="root_err_5s", early_stop_patience=None,
+               quality_particles=8)
+    res = fit(train, held, cfg, episodes=eps)
+    with_ol = [r for r in res.curve if "held_root_err_5s" in r]
+    assert [r["epoch"] for r in with_ol] == [1, 3, 5, 7]  # every 2nd evaluation (eval_every 1)
+    best = min(with_ol, key=lambda r: r["held_root_err_5s"])
+    assert res.metrics["best_epoch"] == best["epoch"]
+    # the returned model is that evaluation's: its open-loop error is recomputed exactly
+    assert open_loop_row(res.model, eps, cfg)["held_root_err_5s"] == pytest.approx(best["held_root_err_5s"], rel=1e-6)
+    with pytest.raises(DataError, match="needs held-out episodes"):
+        fit(train, held, cfg)
+    with pytest.raises(DataError, match="long enough"):
+        fit(train, held, cfg, episodes=episode_sequences(SyntheticSystem(n_x=8, seed=1), n=2, T=40))
+    with pytest.raises(ValueError, match="needs open_loop_every"):
+        _cfg(select_on="root_err_5s")

@@ -186,3 +186,19 @@ def test_command_schedule_covers_the_trained_range_and_beyond():
     assert allh.min() < -1.0 and allh.max() > 1.0  # beyond the trained range
     assert np.isin([-1.0, 0.0, 1.0], allh).all()  # and the task levels themselves
     assert json.dumps(cfg.model_dump())  # documented config is plain data
+
+
+def test_a_corrupt_chunk_is_one_line_naming_the_file(tmp_path):
+    import h5py
+
+    p = tmp_path / "corrupt.h5"
+    rng = np.random.default_rng(6)
+    _write(p, [_episode(rng, 40) for _ in range(3)])
+    with h5py.File(p, "r") as f:
+        info = f["steps/x"].id.get_chunk_info(0)  # the first gzip chunk of the features
+    with open(p, "r+b") as fh:
+        fh.seek(info.byte_offset + 16)
+        fh.write(b"\xff" * 64)
+    with pytest.raises(DataError, match=r"corrupt\.h5: corrupt HDF5 data, a dataset could not be read") as exc:
+        read_windows(p)
+    assert "\n" not in str(exc.value)

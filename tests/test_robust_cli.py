@@ -41,6 +41,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str, int]]:
     empty.write_text("")
     afile = tmp / "afile"
     afile.write_text("not a folder")
+    (tmp / "a").mkdir()  # an existing, empty store (a missing root is its own case)
     root = ["--artifacts", str(tmp / "a")]
     s = ["--config", SMOKE, *root]
     return [
@@ -56,6 +57,10 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str, int]]:
         (["collect-rollouts", *s, "--set", "collect.episode_seconds=.inf"], "field 'collect.episode_seconds'", 2),
         (["navigate", *s, "--set", "navigate.crash_penalty=.inf"], "field 'navigate.crash_penalty'", 2),
         (["navigate", *s, "--set", "evaluate.planner.u_bound=1e400"], "field 'evaluate.planner.u_bound'", 2),
+        (["navigate", *s, "--set", "navigate.crash_penalty=1e300"], "field 'navigate.crash_penalty'", 2),
+        (["collect-rollouts", *s, "--set", "collect.episode_seconds=1e9"], "field 'collect.episode_seconds'", 2),
+        (["imitate", *s, "--set", "env.episode_seconds=1e9"], "field 'env.episode_seconds'", 2),
+        (["artifacts", "verify", "--artifacts", str(tmp / "typo")], "no such folder", 2),
         (["collect-rollouts", "--config", SMOKE, "--artifacts", str(afile)], "is a file, not a folder", 2),
         (["artifacts", "ls", "--artifacts", str(afile)], "is a file, not a folder", 2),
         (["navigate", *s, "--run", "paper", "--map", "bugtrap.yaml"], "dishctl imitate --run paper --iter 1", 2),
@@ -76,7 +81,7 @@ def test_bad_inputs_one_line(tmp_path):
         assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.output, (argv, lines)
         assert time.perf_counter() - t0 < 30, argv  # refused before any simulation
         clear += 1
-    assert clear == len(cases) >= 18
+    assert clear == len(cases) >= 22
 
 
 def test_video_extra_checked_before_simulation(tmp_path):
@@ -291,3 +296,12 @@ def test_permission_denied_is_one_line_naming_the_folder(tmp_path):
     assert v_code == 1 and "4 artifacts checked, 2 corrupt" in v_out
     assert "smoke/iter-1/imitate: manifest: unreadable folder (Permission denied)" in v_err
     assert "smoke/iter-1/collect-rollouts: rollouts.h5: unreadable (Permission denied)" in v_err
+
+
+def test_a_collection_that_gives_no_windows_is_refused_in_one_line(tmp_path):
+    root = ["--config", SMOKE, "--artifacts", str(tmp_path / "a"), "--run", "s"]
+    result = runner.invoke(app, ["collect-rollouts", *root, "--policy", "deepmimic:humanoid3d_walk",
+                                 "--set", "collect.episode_seconds=0.1"])
+    lines = _lines(result)
+    assert result.exit_code == 2 and len(lines) == 1 and "gave 0 windows" in lines[0], result.output
+    assert not (tmp_path / "a" / "s" / "iter-1" / "collect-rollouts").exists()  # nothing finished

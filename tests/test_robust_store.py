@@ -192,3 +192,85 @@ def test_second_writer_can_wait_for_the_first(tmp_path):
     kept = tmp_path / art.manifest["extra"]["replaced"]["kept_at"]
     assert json.loads((kept / "manifest.json").read_text())["config"]["who"] == "A"
     assert all(not problems for _, problems in store.verify())
+
+
+def test_a_replaced_artifact_is_restored_and_the_displaced_one_kept(tmp_path):
+    from typer.testing import CliRunner
+
+    from dishctl.cli import app
+
+    store = ArtifactStore(tmp_path)
+    key = ArtifactKey("r", 1, "fit-latent", "dish")
+    _write(store, key, {"lr": 1e-3}, payload=b"hours of work")
+    _write(store, key, {"lr": 2e-3}, payload=b"a mistyped flag")
+    res = CliRunner().invoke(app, ["artifacts", "restore", key.id, "--artifacts", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "restored r/iter-1/fit-latent-dish" in res.output
+    art = store.get(key.id)
+    assert (art.path / "payload.bin").read_bytes() == b"hours of work" and art.manifest["config"] == {"lr": 1e-3}
+    # the one it displaced is itself a kept copy (restorable in turn), nothing deleted
+    kept = store.kept_copies(key.id)
+    assert len(kept) == 1 and (kept[0] / "payload.bin").read_bytes() == b"a mistyped flag"
+    store.restore(key.id)
+    assert (store.get(key.id).path / "payload.bin").read_bytes() == b"a mistyped flag"
+    assert all(not problems for _, problems in store.verify())
+    # nothing kept: one line, exit 2
+    none = CliRunner().invoke(app, ["artifacts", "restore", "r/iter-1/collect-rollouts", "--artifacts", str(tmp_path)])
+    assert none.exit_code == 2 and "no replaced copy kept" in none.output
+
+
+@pytest.mark.parametrize("cmd", [["ls"], ["verify"], ["gc"], ["restore", "r/iter-1/x"]])
+def test_a_missing_artifact_root_is_an_error_not_an_empty_store(tmp_path, cmd):
+    from typer.testing import CliRunner
+
+    from dishctl.cli import app
+
+    res = CliRunner().invoke(app, ["artifacts", *cmd, "--artifacts", str(tmp_path / "typo")])
+    assert res.exit_code == 2 and "no such folder" in res.output
+    assert len([ln for ln in res.output.splitlines() if ln.strip()]) == 1, res.output
+
+
+def test_the_frozen_note_names_the_command_that_unfreezes(tmp_path):
+    store = ArtifactStore(tmp_path)
+    _write(store, ArtifactKey("x", 1, "imitate"), {"a": 1})
+    store.freeze("x")
+    assert "`dishctl artifacts freeze x --undo`" in (tmp_path / "x" / "FROZEN").read_text()
+
+
+def test_a_writer_that_waited_reuses_what_the_first_made(tmp_path):
+    """Two identical stage runs at once with DISHCTL_LOCK_WAIT_S: the second waits for the lock,
+    then finds the artifact made and up to date, and reuses it (no error, nothing redone)."""
+    import threading
+
+    from dishctl.config import RunConfig
+    from stages._common import Prepared, Stage, run_stage
+
+    calls = []
+
+    def body(ctx, w):
+        calls.append(1)
+        entered.set()
+        import time
+
+        time.sleep(1.0)
+        (w.dir / "out.txt").write_text("made once")
+        return ["made"]
+
+    entered = threading.Event()
+    stage = Stage(name="toy-wait", summary="toy", key=lambda cfg, l, o: ArtifactKey(cfg.run, l, "toy-wait"),
+                  inputs=lambda cfg, l, o: [], prepare=lambda ctx: Prepared({"x": 1}, []), body=body,
+                  seed_name=lambda o: "toy-wait")
+    cfg = RunConfig(run="t", artifact_root=str(tmp_path))
+    results = {}
+
+    def go(name, wait):
+        results[name] = run_stage(stage, cfg, ArtifactStore(tmp_path, lock_wait_s=wait))
+
+    a = threading.Thread(target=go, args=("a", 0.0))
+    a.start()
+    assert entered.wait(10)
+    go("b", 30.0)  # blocks on the lock until a finishes
+    a.join(30)
+    assert calls == [1]
+    assert not results["a"].up_to_date and results["b"].up_to_date
+    assert results["b"].artifact.id == "t/iter-1/toy-wait"

@@ -103,10 +103,28 @@ class FitLatentConfig(StrictModel):
     gait_hz: float = Field(1.0 / 1.2333, gt=0, description="Gait frequency [Hz] of the latent-structure number "
                            "(walker clips: one 38-frame cycle at 30 fps = 1.233 s).")
     quality_particles: int = Field(32, ge=1, description="Particles of the open-loop root-path predictions.")
+    open_loop_history: Optional[int] = Field(
+        None, ge=2, description="Model steps of history the open-loop root-error metric infers the state from "
+        "(None: apiae.K). The planner infers from its `history_steps` (10), so a model fitted on longer windows "
+        "is judged with 10 here, the way the planner uses it.")
+    open_loop_every: Optional[int] = Field(
+        None, ge=1, description="Also compute the held-out open-loop root error (1 s, 5 s; `open_loop_history` "
+        "frames of history, `quality_particles` particles, starts every 2 s) at every N-th evaluation, into the "
+        "curve as held_root_err_1s / held_root_err_5s (None: only at the end).")
+    select_on: Literal["objective", "root_err_5s"] = Field(
+        "objective", description="What chooses the kept weights and drives early stopping: 'objective' = the "
+        "held-out objective (DISH: ELBO); 'root_err_5s' = the held-out open-loop root error at 5 s, what the "
+        "planner needs (needs open_loop_every; the lr plateau schedule still follows the objective).")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
     plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],
                                 description="Constant commands of the plotted open-loop rollouts.")
+
+    @model_validator(mode="after")
+    def _selection_needs_open_loop(self) -> "FitLatentConfig":
+        if self.select_on == "root_err_5s" and self.open_loop_every is None:
+            raise ValueError("select_on 'root_err_5s' needs open_loop_every (how often to compute it)")
+        return self
 
 
 class CommandScheduleConfig(StrictModel):
@@ -132,7 +150,7 @@ class CollectConfig(StrictModel):
     """The `collect-rollouts` stage."""
 
     episodes: int = Field(64, ge=1, description="Rollouts to collect.")
-    episode_seconds: float = Field(20.0, gt=0, description="Maximum rollout length (DeepMimic: 20 s).")
+    episode_seconds: float = Field(20.0, gt=0, le=3600, description="Maximum rollout length (DeepMimic: 20 s; at most an hour).")
     workers: int = Field(2, ge=1, description="Worker processes running the simulation.")
     feature_set: str = Field("vel90", description="Model features stored with the states (dishctl.sim.features).")
     model_dt: float = Field(0.1, gt=0, description="Model step; windows take every (model_dt * control_hz)-th step.")

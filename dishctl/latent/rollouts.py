@@ -32,6 +32,7 @@ a model expects (`DataError`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -285,9 +286,23 @@ def open_rollouts(path: str | Path):
     return f
 
 
+@contextlib.contextmanager
+def _reading(path: Path):
+    """`open_rollouts`, with an HDF5 read error inside (a corrupt chunk: h5py's OSError) turned
+    into one line naming the file."""
+    f = open_rollouts(path)
+    try:
+        yield f
+    except OSError as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise DataError(f"{path}: corrupt HDF5 data, a dataset could not be read ({first[:160]})") from None
+    finally:
+        f.close()
+
+
 def read_attrs(path: str | Path) -> dict[str, Any]:
     """The file's attributes as plain Python values (JSON fields decoded)."""
-    with open_rollouts(path) as f:
+    with _reading(Path(path)) as f:
         return _attrs(f)
 
 
@@ -329,7 +344,7 @@ def read_windows(path: str | Path, expect_feature_set: str | None = None, K: int
     rules: within an episode, never reaching a fall). `expect_feature_set` guards against fitting
     or evaluating a model on features it was not built for."""
     path = Path(path)
-    with open_rollouts(path) as f:
+    with _reading(Path(path)) as f:
         attrs = _attrs(f)
         fs = attrs["feature_set"]
         if expect_feature_set is not None and fs != expect_feature_set:
@@ -395,7 +410,7 @@ def read_episodes(path: str | Path, episodes: list[int] | np.ndarray | None = No
     (nor the `fall_margin_steps` rows before it) of an episode that fell."""
     path = Path(path)
     out: list[EpisodeSequence] = []
-    with open_rollouts(path) as f:
+    with _reading(Path(path)) as f:
         stride, margin = int(f.attrs["stride"]), int(f.attrs["fall_margin_steps"])
         st, ln, fl = f["episodes/start"][:], f["episodes/length"][:], f["episodes/fell"][:]
         want = range(len(st)) if episodes is None else [int(e) for e in episodes]

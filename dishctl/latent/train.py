@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ from dishctl.latent.apiae import DishModel
 from dishctl.latent.base import InternalModel
 from dishctl.latent.config import FitLatentConfig
 from dishctl.latent.io import ModelMeta
-from dishctl.latent.rollouts import WindowSet
+from dishctl.latent.rollouts import EpisodeSequence, WindowSet
 from dishctl.registry import DISH, MODELS
 
 ProgressFn = Callable[..., None]
@@ -174,10 +174,12 @@ class _Progress:
     epoch: int = 0
     elapsed: float = 0.0
     lr: float = 0.0
-    best: float = math.inf  # best held-out objective so far
+    best: float = math.inf  # best value of the selection metric so far (cfg.select_on)
     best_epoch: int = 0
-    bad_evals: int = 0  # evaluations since the last improvement (early stopping)
+    bad_evals: int = 0  # evaluations since the last improvement of the selection metric (early stopping)
     bad_lr: int = 0  # evaluations since the last improvement or lr reduction (plateau schedule)
+    best_obj: float = math.nan  # best held-out objective (the lr schedule's); nan: as `best` (older checkpoints)
+    n_evals: int = 0  # evaluations so far (open_loop_every counts them)
 
 
 def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, prog: _Progress,
@@ -206,12 +208,15 @@ def matmul_precision(mode: str):
 
 def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
         checkpoint: str | Path | None = None, model: InternalModel | None = None,
-        scalars: Callable[[dict[str, float]], None] | None = None) -> FitResult:
+        scalars: Callable[[dict[str, float]], None] | None = None,
+        episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
     """Fit cfg.model on `train` until the held-out objective stops improving, evaluating on `held`.
 
     `model`: start from these weights and this normalisation (a warm start) instead of a fresh
     model. Resumes from `checkpoint` if it exists (the resumed run continues the same schedule).
     `scalars` is called with every row of the curve as it is made (e.g. a `dishctl.tblog.ScalarLog`).
+    `episodes`: the held-out episodes of the open-loop root error (`cfg.open_loop_every`,
+    `cfg.select_on = 'root_err_5s'`).
 
     Subnormal floats are flushed to zero while fitting: the particle weights put gradients of
     1e-38 and below on most particles, x86 CPUs compute on subnormals many times slower, and
@@ -219,7 +224,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     torch.set_flush_denormal(True)
     try:
         with matmul_precision(cfg.matmul_precision):
-            return _fit(train, held, cfg, progress, checkpoint, model, scalars)
+            return _fit(train, held, cfg, progress, checkpoint, model, scalars, episodes)
     finally:
         torch.set_flush_denormal(False)  # torch's (and the CPU's) default
 
@@ -231,8 +236,15 @@ def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
 
 def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None,
          checkpoint: str | Path | None, model: InternalModel | None,
-         scalars: Callable[[dict[str, float]], None] | None = None) -> FitResult:
+         scalars: Callable[[dict[str, float]], None] | None = None,
+         episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
     _check_windows(train, cfg, "training windows")
+    if cfg.open_loop_every is not None and not episodes:
+        raise DataError("fit_latent.open_loop_every needs held-out episodes for the open-loop root error")
+    if cfg.select_on == "root_err_5s" and not any(
+            len(ep) > (cfg.open_loop_history or cfg.apiae.K) - 1 + round(5.0 / cfg.apiae.dt) for ep in episodes or ()):
+        raise DataError("fit_latent.select_on 'root_err_5s': no held-out episode is long enough for a 5 s "
+                        "open-loop prediction after its history")
     _check_windows(held, cfg, "held-out windows")
     device = cfg.device
     n_shards = _set_threads(cfg)
@@ -258,7 +270,7 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
         over_time = _over_time(cfg, t_start)
         converged = False
         if _evaluation_due(cfg, epoch, start_epoch, last, over_time):
-            best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state)
+            best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state, episodes)
         curve.append(row)
         if scalars is not None:
             scalars(row)
@@ -271,7 +283,7 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
             stopped = stop
             break
     sharded.close()
-    if best_state is not None and cfg.early_stop_patience is not None:
+    if best_state is not None and (cfg.early_stop_patience is not None or cfg.select_on != "objective"):
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
     metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))
@@ -411,21 +423,49 @@ def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optim
             "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch, "skipped_batches": skipped}
 
 
+def _improves(value: float, best: float, min_delta: float) -> bool:
+    """Whether `value` beats `best` (lower is better) by min_delta relative to |best|."""
+    return math.isfinite(value) and value < best - min_delta * abs(best if math.isfinite(best) else value)
+
+
+def open_loop_row(model: InternalModel, episodes: Sequence[EpisodeSequence], cfg: FitLatentConfig) -> dict[str, float]:
+    """The held-out open-loop root error at 1 s and 5 s as curve columns (held_root_err_1s/5s): starts
+    every 2 s, `cfg.open_loop_history` frames of history, a fixed seed, so points are comparable."""
+    from dishctl.latent.quality import open_loop_root_error
+
+    m = open_loop_root_error(model, episodes, cfg.open_loop_history or cfg.apiae.K, starts_every_s=2.0,
+                             n_particles=cfg.quality_particles, seed=cfg.seed + 777)
+    return {f"held_{k}": v for k, v in m.items() if k in ("root_err_1s", "root_err_5s")}
+
+
 def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentConfig, row: dict[str, float],
                         prog: _Progress, epoch: int, best_state: dict[str, Tensor] | None,
+                        episodes: Sequence[EpisodeSequence] | None = None,
                         ) -> tuple[dict[str, Tensor] | None, bool]:
-    """Add the held-out metrics to `row`, keep the weights when the held-out objective improved,
-    step the plateau schedule otherwise; (best weights, converged by early stopping)."""
+    """Add the held-out metrics to `row` (and the open-loop root error when due); keep the weights
+    when the selection metric (`cfg.select_on`) improved; step the plateau schedule when the held-out
+    objective did not; (best weights, converged by early stopping)."""
     row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
+    if cfg.open_loop_every is not None and episodes and prog.n_evals % cfg.open_loop_every == 0:
+        row.update(open_loop_row(model, episodes, cfg))
+    prog.n_evals += 1
     obj = held_objective(cfg.model, row)
-    if math.isfinite(obj) and obj < prog.best - cfg.early_stop_min_delta * abs(prog.best if math.isfinite(prog.best) else obj):
-        prog.best, prog.best_epoch, prog.bad_evals, prog.bad_lr = obj, epoch + 1, 0, 0
-        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    if math.isnan(prog.best_obj):  # a checkpoint from before best_obj: `best` was the objective's
+        prog.best_obj = prog.best if cfg.select_on == "objective" else math.inf
+    if _improves(obj, prog.best_obj, cfg.early_stop_min_delta):
+        prog.best_obj, prog.bad_lr = obj, 0
     else:
-        prog.bad_evals += 1
         prog.bad_lr += 1
         if cfg.lr_schedule == "plateau" and prog.bad_lr > cfg.lr_patience and prog.lr > cfg.lr_min:
             prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
+    sel = obj if cfg.select_on == "objective" else row.get("held_root_err_5s")
+    if sel is None:  # the selection metric is not computed at this evaluation
+        return best_state, False
+    if _improves(sel, prog.best, cfg.early_stop_min_delta):
+        prog.best, prog.best_epoch, prog.bad_evals = sel, epoch + 1, 0
+        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    else:
+        prog.bad_evals += 1
     return best_state, cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
 
 

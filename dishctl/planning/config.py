@@ -13,7 +13,7 @@ from typing import Annotated
 from pydantic import Field
 
 from dishctl._base import StrictModel
-from dishctl.registry import DISH, MODELS, PLANNERS, TASKS
+from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS, TASKS
 
 ModelName = Annotated[str, MODELS.validator()]
 
@@ -86,11 +86,11 @@ class NavigateConfig(StrictModel):
 
     map: str = Field("bugtrap", description="Map YAML path, or a bare name resolved against configs/maps/.")
     model: ModelName = Field(DISH, description="Internal model to plan with.")
-    planner_kind: Annotated[str, PLANNERS.validator()] = Field("particle", description="'particle' = Algorithm 1 with the full horizon; 'greedy' = horizon of one step (no-planning baseline).")
+    planner_kind: Annotated[str, PLANNERS.validator()] = Field(PARTICLE, description="'particle' = Algorithm 1 with the full horizon; 'greedy' = horizon of one step (no-planning baseline).")
     episodes: int = Field(1, gt=0, description="Episodes (seeds seed .. seed+episodes-1).")
     seed: int = Field(0, description="Base seed.")
-    crash_penalty: float = Field(1e5, ge=0, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
-    reach_bonus: float = Field(1e4, ge=0, description="Reward bonus for a planned position inside the goal radius (paper: 1e4).")
+    crash_penalty: float = Field(1e5, ge=0, le=1e30, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
+    reach_bonus: float = Field(1e4, ge=0, le=1e30, description="Reward bonus for a planned position inside the goal radius (paper: 1e4).")
     bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(temperature=10.0, u_bound=1.5),

@@ -44,6 +44,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.particles import systematic_resample as resample_rows
 from dishctl.planning.config import PlannerConfig
 from dishctl.planning.rewards import TaskReward
+from dishctl.registry import DISH
 
 
 @dataclass
@@ -320,7 +321,7 @@ def folded_dish_dynamics(model: InternalModel):
     features phi = [z, 1, v]."""
     dyn: Any = getattr(model, "dyn", None)
     dec = _folded_decoder(model)
-    if (getattr(model, "kind", None) != "dish" or dec is None or not hasattr(dyn, "gate") or not hasattr(dyn, "M")
+    if (getattr(model, "kind", None) != DISH or dec is None or not hasattr(dyn, "gate") or not hasattr(dyn, "M")
             or dyn.n_x > dyn.n_linear):
         return None
     n_z, dt, noise_dt = int(dyn.n_x), float(model.dt), float(getattr(model, "noise_dt", model.dt))

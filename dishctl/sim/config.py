@@ -32,7 +32,7 @@ class EnvConfig(StrictModel):
         gt=0,
         description="Stable-PD update rate [Hz]; None = physics_hz (pybullet's port: every physics step). A lower rate holds each torque over physics_hz/pd_hz steps (faster, less faithful).",
     )
-    episode_seconds: float = Field(20.0, gt=0, description="Episode length before truncation [s] (DeepMimic: 20).")
+    episode_seconds: float = Field(20.0, gt=0, le=3600, description="Episode length before truncation [s] (DeepMimic: 20; at most an hour).")
     features: str = Field("vel90", description="Feature set x = f(s) reported in info['features'] (dishctl.sim.features).")
     random_phase_init: bool = Field(True, description="Reference state initialisation at a uniformly random clip phase.")
     early_termination: bool = Field(True, description="End the episode when a body other than the feet touches the ground.")

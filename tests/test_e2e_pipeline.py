@@ -24,6 +24,10 @@ def test_smoke_pipeline_end_to_end_then_up_to_date(tmp_path):
     base = ["--config", str(REPO / "configs" / "smoke.yaml"), "--run", "e2e", "--artifacts", str(root)]
     first = _dishctl("pipeline", *base, cwd=REPO)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    # pybullet's C-level output (urdfdom warnings, the build banner) is captured in every stage
+    noise = [ln for ln in (first.stdout + first.stderr).splitlines()
+             if "b3Warning" in ln or "urdfdom" in ln or "pybullet build time" in ln]
+    assert not noise, noise[:3]
 
     expected = {"imitate", "collect-rollouts", "fit-latent-dish", "evaluate", "navigate-bugtrap-particle-dish"}
     stage_dirs = {p.name for p in (root / "e2e" / "iter-1").iterdir() if (p / "manifest.json").is_file()}

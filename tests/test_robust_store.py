@@ -274,3 +274,28 @@ def test_a_writer_that_waited_reuses_what_the_first_made(tmp_path):
     assert calls == [1]
     assert not results["a"].up_to_date and results["b"].up_to_date
     assert results["b"].artifact.id == "t/iter-1/toy-wait"
+
+
+def test_a_map_is_hashed_by_what_it_resolves_to_not_the_string_typed(tmp_path):
+    """`--map bugtrap`, `--map bugtrap.yaml` and the file's path are one navigate config (the same
+    hash, so the shipped artifact stays up to date); a map file with other content is another."""
+    from dishctl.config import load_run_config
+    from dishctl.configio import config_hash
+    from stages import navigate
+    from stages._common import make_ctx, prepare
+
+    # the shipped artifact's command: --run reference --map bugtrap --set navigate.episodes=10
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", "navigate.episodes=10"])
+    store = ArtifactStore(REPO / "artifacts")
+
+    def hashed(map_name):
+        opts = {"map_name": map_name, "planner": "particle", "model": "dish", "video": None, "policy": None}
+        ctx = make_ctx(navigate.STAGE, cfg, store, 1, opts)
+        return config_hash(prepare(ctx).config)
+
+    shipped = store.get("reference/iter-1/navigate-bugtrap-particle-dish", check=False).manifest["config_hash"]
+    src = REPO / "configs" / "maps" / "bugtrap.yaml"
+    assert hashed("bugtrap") == hashed("bugtrap.yaml") == hashed(str(src)) == shipped
+    other = tmp_path / "bugtrap.yaml"
+    other.write_text(src.read_text().replace("goal: {x: 6.0,", "goal: {x: 6.5,", 1))
+    assert hashed(str(other)) != shipped

@@ -111,6 +111,7 @@ def main() -> None:
     ap.add_argument("--rollouts", default=None, help="collect-rollouts artifact id (default: the fit's)")
     ap.add_argument("--episodes", default=None, help="comma-separated episode indices (default: the fit's held-out)")
     ap.add_argument("--checkpoint", default=None, help="a running fit's train_state.pt to load into the model")
+    ap.add_argument("--noise-dt", type=float, default=None, help="that fit's apiae.noise_dt, if not the artifact's")
     ap.add_argument("--artifacts", default="artifacts")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -119,6 +120,8 @@ def main() -> None:
     model = load_internal_model(art, art.manifest["variant"], "cpu")
     if args.checkpoint:
         model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=True)["model"])
+    if args.noise_dt is not None:
+        model.noise_dt = float(args.noise_dt)
     roll = st.get(args.rollouts or art.manifest["extra"]["rollouts"])
     held = [int(e) for e in args.episodes.split(",")] if args.episodes else art.manifest["extra"]["held_out_episodes"]
     eps = read_episodes(roll.file("rollouts.h5"), held)

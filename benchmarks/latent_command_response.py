@@ -27,7 +27,7 @@ import json
 import numpy as np
 import torch
 
-from dishctl.latent.quality import open_loop_root_error
+from dishctl.latent.quality import open_loop_root_error, open_loop_root_motion
 from dishctl.latent.rollouts import read_episodes, read_windows
 from dishctl.latent.train import root_path
 from dishctl.store import ArtifactStore
@@ -65,17 +65,7 @@ def error_by_command(model, episodes, K=10, S=50, n=32, hop=10, seed=0):
     rows = []
     for ep in episodes:
         for t0 in range(K - 1, len(ep) - S - 1, hop):
-            x_hist = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
-            h_hist = torch.as_tensor(ep.h[t0 - K + 1:t0 + 1], dtype=torch.float32)
-            u = ep.h[t0:t0 + S] if model.control == "h" else ep.a[t0:t0 + S]
-            with torch.no_grad():
-                s = model.initial_state(x_hist, n, gen, h_hist=h_hist)
-                rms = []
-                for k in range(S):
-                    rms.append(model.root_motion(s))
-                    noise = torch.randn(n, model.n_noise, generator=gen) if model.n_noise else None
-                    s = model.step(s, torch.as_tensor(u[k], dtype=torch.float32).expand(n, -1), noise)
-            rm = torch.stack(rms).numpy().astype(np.float64)
+            rm = open_loop_root_motion(model, ep, t0, K, S, n, gen)
             pose = root_path(rm, model.dt, np.repeat(ep.pose[t0][None], n, 0))
             rec = (ep.x[t0:t0 + S][:, idx] * sign).astype(np.float64)
             err = float(np.linalg.norm(pose[S, :, :2].mean(0) - ep.pose[t0 + S, :2]))

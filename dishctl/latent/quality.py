@@ -32,6 +32,25 @@ def _root_path(rm: np.ndarray, dt: float, pose0: np.ndarray) -> np.ndarray:
     return root_path(rm, dt, pose0)
 
 
+def open_loop_root_motion(model: InternalModel, ep: EpisodeSequence, t0: int, K: int, S: int, n_particles: int,
+                          gen: torch.Generator) -> np.ndarray:
+    """Decoded root motion (S, n, 3) of `n_particles` open-loop rollouts of S steps from frame t0 of
+    `ep`: the state inferred from the K frames ending at t0 (with the commands applied over them),
+    then stepped under the recorded controls (h for DISH / shs', the mean action for sas' / zaz')."""
+    x_hist = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
+    # commands applied at the K history frames (the last, applied from t0 on, is unused)
+    h_hist = torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32)
+    u = ep.h[t0:t0 + S] if model.control == "h" else ep.a[t0:t0 + S]
+    with torch.no_grad():
+        state = model.initial_state(x_hist, n_particles, gen, h_hist=h_hist)
+        rms = []
+        for k in range(S):
+            rms.append(model.root_motion(state))
+            noise = torch.randn(n_particles, model.n_noise, generator=gen) if model.n_noise else None
+            state = model.step(state, torch.as_tensor(u[k], dtype=torch.float32).expand(n_particles, -1), noise)
+    return torch.stack(rms).numpy().astype(np.float64)
+
+
 def open_loop_root_error(model: InternalModel, episodes: Sequence[EpisodeSequence], K: int,
                          horizons_s: Sequence[float] = (1.0, 5.0), starts_every_s: float = 1.0,
                          n_particles: int = 32, seed: int = 0) -> dict[str, float]:
@@ -57,18 +76,7 @@ def open_loop_root_error(model: InternalModel, episodes: Sequence[EpisodeSequenc
             if not reach:
                 break
             S = max(reach)
-            x_hist = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
-            # commands applied at the K history frames (the last, applied from t0 on, is unused)
-            h_hist = torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32)
-            u = ep.h[t0:t0 + S] if model.control == "h" else ep.a[t0:t0 + S]
-            with torch.no_grad():
-                state = model.initial_state(x_hist, n_particles, gen, h_hist=h_hist)
-                rms = []
-                for k in range(S):
-                    rms.append(model.root_motion(state))
-                    noise = torch.randn(n_particles, model.n_noise, generator=gen) if model.n_noise else None
-                    state = model.step(state, torch.as_tensor(u[k], dtype=torch.float32).expand(n_particles, -1), noise)
-            rm = torch.stack(rms).numpy().astype(np.float64)  # (S, n, 3)
+            rm = open_loop_root_motion(model, ep, t0, K, S, n_particles, gen)  # (S, n, 3)
             pose = _root_path(rm, dt, np.repeat(ep.pose[t0][None], n_particles, 0))  # (S+1, n, 3)
             rec = (ep.x[t0:t0 + S][:, idx] * sign)[:, None].astype(np.float64)  # (S, 1, 3)
             floor = _root_path(rec, dt, ep.pose[t0][None])

@@ -80,18 +80,9 @@ def posterior_control(model, windows, seed=0, max_windows=600):
     sel = np.arange(len(windows))[:: max(1, len(windows) // max_windows)][:max_windows]
     xn = model.normalise(torch.as_tensor(windows.x[sel]))
     h = torch.as_tensor(windows.h[sel], dtype=torch.float32)
-    gen = torch.Generator().manual_seed(seed)
-    cfg = model.cfg
-    mu0, var0, uff = model.inf(xn)
-    for r in range(cfg.R):
-        res = model._pass(xn, h, mu0, var0, uff, cfg.L, gen, keep_path=False)
-        if r == cfg.R - 1:
-            break
-        alpha = res.logw.exp().unsqueeze(-1)
-        mu0 = mu0 + cfg.update_rate * ((alpha * res.z0).sum(1) - mu0)
-        uff = uff + cfg.update_rate * (alpha.unsqueeze(-1) * res.dw).sum(1) / model.noise_dt
-    alpha = res.logw.exp()[..., None, None]
-    u = uff + (alpha * res.dw).sum(1) / model.noise_dt  # (B, K-1, n_u)
+    res = model.elbo_normalised(xn, h, torch.Generator().manual_seed(seed))  # the R passes of the objective
+    alpha = res.last.logw.exp()[..., None, None]
+    u = res.uff + (alpha * res.last.dw).sum(1) / model.noise_dt  # (B, K-1, n_u)
     return h.mean((1, 2)).numpy(), u.mean((1, 2)).numpy(), float(u.pow(2).mean().sqrt())
 
 

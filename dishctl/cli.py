@@ -189,11 +189,11 @@ def _store(cfg_or_root: Any):
     return ArtifactStore(root, lock_wait_s=float(os.environ.get("DISHCTL_LOCK_WAIT_S", "0") or 0))
 
 
-def _store_at(root: Optional[Path], config: Optional[Path], must_exist: bool = True):
+def _store_at(root: Optional[Path], config: Optional[Path]):
     """The store at --artifacts, or at the config's artifact_root (which must exist: listing or
     verifying a mistyped root would otherwise report an empty store and exit 0)."""
     store = _store(root if root is not None else _root_from_config(config))
-    if must_exist and not store.root.is_dir():
+    if not store.root.is_dir():
         from dishctl.errors import ArtifactError
 
         raise ArtifactError(f"artifact root {store.root}: no such folder (--artifacts, or the config's artifact_root)")
@@ -509,12 +509,7 @@ def artifacts_restore(
         final, aside = store.restore(artifact_id, copy)
         out.print(f"restored {artifact_id} from the kept copy" + (f"; the one it replaced is kept at {aside}" if aside else ""),
                   highlight=False)
-        problems = store.problems(store.get(artifact_id, check=False))
-        if problems:
-            raise_bad = "; ".join(problems)
-            from dishctl.errors import ArtifactError
-
-            raise ArtifactError(f"restored {artifact_id}, but it does not verify: {raise_bad}")
+        store.get(artifact_id)  # verified against its manifest: ArtifactError naming the file otherwise
 
     _guard(go)
 

@@ -149,6 +149,11 @@ def _stamp() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
 
 
+def _aside(final: Path) -> Path:
+    """Where the artifact folder `final` is kept when it is replaced: `.replaced/<name>-<UTC stamp>`."""
+    return final.parent / _REPLACED / f"{final.name}-{_stamp()}"
+
+
 # (resolved path, mtime_ns, size) -> sha256: each payload is hashed once per process while unchanged
 _HASHED: dict[tuple[str, int, int], str] = {}
 
@@ -376,7 +381,7 @@ class StageWriter:
                 files[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
         aside = None
         if self.final.exists():
-            aside = self.final.parent / _REPLACED / f"{self.key.name}-{_stamp()}"
+            aside = _aside(self.final)
             self.extra["replaced"] = {"kept_at": aside.relative_to(self.store.root).as_posix(),
                                       "why": self._replacing or "--force"}
         manifest = {
@@ -763,7 +768,7 @@ class ArtifactStore:
             final = self.root / run / it / name
             aside = None
             if final.exists():
-                aside = final.parent / _REPLACED / f"{name}-{_stamp()}"
+                aside = _aside(final)
                 os.replace(final, aside)
             os.replace(src, final)
         finally:

@@ -71,6 +71,7 @@ class ElboResult:
     elbo_first: Tensor  # (B,) ELBO of the first pass (what R = 1 would report)
     ess: Tensor  # (B,) mean ESS of the last pass
     last: PassResult
+    uff: Tensor | None = None  # (B, K-1, n_u) the feed-forward controls of the last pass (after the adaptations)
 
 
 class DishModel(InternalModel):
@@ -221,7 +222,7 @@ class DishModel(InternalModel):
                 d_mu, d_u = d_mu.detach(), d_u.detach()
             mu0, uff = mu0 + d_mu, uff + d_u
         assert first is not None  # set by the first pass (R >= 1)
-        return ElboResult(elbo=res.bound, elbo_first=first, ess=res.ess, last=res)
+        return ElboResult(elbo=res.bound, elbo_first=first, ess=res.ess, last=res, uff=uff)
 
     def elbo(self, x: Tensor, h: Tensor, generator: torch.Generator | None = None, **kw: Any) -> ElboResult:
         """`elbo_normalised` on raw features x (B, K, n_x)."""

@@ -287,7 +287,7 @@ def open_rollouts(path: str | Path):
 
 
 @contextlib.contextmanager
-def _reading(path: Path):
+def _reading(path: str | Path):
     """`open_rollouts`, with an HDF5 read error inside (a corrupt chunk: h5py's OSError) turned
     into one line naming the file."""
     f = open_rollouts(path)
@@ -302,7 +302,7 @@ def _reading(path: Path):
 
 def read_attrs(path: str | Path) -> dict[str, Any]:
     """The file's attributes as plain Python values (JSON fields decoded)."""
-    with _reading(Path(path)) as f:
+    with _reading(path) as f:
         return _attrs(f)
 
 
@@ -344,7 +344,7 @@ def read_windows(path: str | Path, expect_feature_set: str | None = None, K: int
     rules: within an episode, never reaching a fall). `expect_feature_set` guards against fitting
     or evaluating a model on features it was not built for."""
     path = Path(path)
-    with _reading(Path(path)) as f:
+    with _reading(path) as f:
         attrs = _attrs(f)
         fs = attrs["feature_set"]
         if expect_feature_set is not None and fs != expect_feature_set:
@@ -410,7 +410,7 @@ def read_episodes(path: str | Path, episodes: list[int] | np.ndarray | None = No
     (nor the `fall_margin_steps` rows before it) of an episode that fell."""
     path = Path(path)
     out: list[EpisodeSequence] = []
-    with _reading(Path(path)) as f:
+    with _reading(path) as f:
         stride, margin = int(f.attrs["stride"]), int(f.attrs["fall_margin_steps"])
         st, ln, fl = f["episodes/start"][:], f["episodes/length"][:], f["episodes/fell"][:]
         want = range(len(st)) if episodes is None else [int(e) for e in episodes]

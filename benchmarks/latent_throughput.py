@@ -1,4 +1,4 @@
-"""APIAE training throughput: windows per second of one optimiser step (K=10, n_x=90, L=32, R=4).
+"""APIAE training throughput: windows per second of one optimiser step (K=10, n_x=90, L=32, R=4 by default, --R).
 
 Each configuration runs in a fresh subprocess (thread settings such as OMP_WAIT_POLICY only take
 effect before torch loads), rounds are interleaved so load from other processes hits every
@@ -20,8 +20,9 @@ fastest naive row of the run (1 or t threads), the fairer baseline when load mak
 stall.
 
 Rows: `dish` is what `fit` runs (fused kernels, full gradient through the adaptations, the
-row-sparse backward of the generative net, the batch split into one shard per thread, one intra-op
-thread each); `dish-dense` the same with the dense backward (`grad_row_tol = 0`, the previous code
+row-sparse backward of the generative net, the batch split into one shard per core, each shard in
+its own process with one intra-op thread: `fit_latent.shard_workers: processes`); `dish-threads` the
+same shards in threads of one process (`shard_workers: threads`, the previous code path); `dish-dense` the same with the dense backward (`grad_row_tol = 0`, the previous code
 path); `dish-envelope` runs the adaptations without a graph; `-bf16` lets oneDNN compute the fp32 matmuls in bf16 (fit-latent's
 `matmul_precision: bf16`); `intraop` rows use torch's OpenMP threads instead of shards, with libgomp's
 default (`passive`) or spinning (`active`, OMP_WAIT_POLICY=ACTIVE) wait policy. The breakdown splits
@@ -133,8 +134,9 @@ def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, x=No
 
 
 def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt_grad: str, shards: int = 1,
-                      row_tol: float | None = None, data=None):
-    """One optimiser step as `dishctl.latent.train.fit` takes it (ShardedStep over `shards` threads).
+                      row_tol: float | None = None, data=None, workers: str = "processes"):
+    """One optimiser step as `dishctl.latent.train.fit` takes it (`make_step`: `shards` shards in
+    worker processes, or in threads with workers='threads').
     `data` = (model, xn, h): a fitted model and real normalised windows instead of a fresh model
     on standard-normal windows; `row_tol` overrides the row-sparse backward's tolerance."""
     import torch
@@ -142,7 +144,8 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
     from dishctl.latent.apiae import DishModel
     from dishctl.latent.config import APIAEConfig
     from dishctl.latent.io import ModelMeta
-    from dishctl.latent.train import Batch, ShardedStep
+    from dishctl.latent.shards import make_step
+    from dishctl.latent.train import Batch
 
     g = torch.Generator().manual_seed(seed)
     if data is None:
@@ -155,7 +158,7 @@ def dish_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, adapt
         model.cfg.grad_row_tol = row_tol
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     batch = Batch(xn, h, torch.zeros(B, K - 1, 1))
-    sharded = ShardedStep(shards, flush_denormal=True)
+    sharded = make_step(shards, model, workers, flush_denormal=True)
 
     def step():
         torch.set_flush_denormal(True)  # as `fit` does (per thread; off again for the naive rows)
@@ -189,7 +192,7 @@ def worker(args: argparse.Namespace) -> None:
         torch.backends.mkldnn.matmul.fp32_precision = "bf16"
     shards = args.threads if args.par == "shards" else 1
     torch.set_num_threads(1 if args.par == "shards" else args.threads)
-    B, K, n_x, L, R = args.batch, 10, 90, 32, 4
+    B, K, n_x, L, R = args.batch, 10, 90, 32, args.R
     data = real_data(args)
     if data is not None:
         B = data[1].shape[0]
@@ -198,7 +201,8 @@ def worker(args: argparse.Namespace) -> None:
         step = naive_step_factory(B, K, n_x, L, R, 0, x=None if data is None else data[1])
     else:
         step = dish_step_factory(B, K, n_x, L, R, 0, "envelope" if args.impl == "dish-envelope" else "full",
-                                 shards, row_tol=0.0 if args.impl == "dish-dense" else None, data=data)[0]
+                                 shards, row_tol=0.0 if args.impl == "dish-dense" else None, data=data,
+                                 workers="threads" if args.impl == "dish-threads" else "processes")[0]
     step()
     step()  # warm-up
     best = math.inf
@@ -214,7 +218,7 @@ def breakdown(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(1)
-    B, K, n_x, L, R = args.batch, 10, 90, 32, 4
+    B, K, n_x, L, R = args.batch, 10, 90, 32, args.R
     data = real_data(args)
     if data is not None:
         B, n_x = data[1].shape[0], data[1].shape[2]
@@ -291,7 +295,7 @@ def inprocess(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(1)
-    B, K, n_x, L, R = args.batch, 10, 90, 32, 4
+    B, K, n_x, L, R = args.batch, 10, 90, 32, args.R
     steps = {}
     for impl in ("naive", "dish", "dish-dense", "dish-envelope"):
         data = real_data(args)  # a fresh copy of the fitted model per row
@@ -324,7 +328,7 @@ def inprocess(args: argparse.Namespace) -> None:
               f"{wall['naive'] / wall[k]:15.2f}")
 
 
-def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int, data_args: list[str]) -> dict:
+def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int, data_args: list[str], R: int = 4) -> dict:
     bf16 = impl.endswith("-bf16")
     impl = impl.removesuffix("-bf16")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -332,7 +336,7 @@ def run_sub(impl: str, threads: int, par: str, omp: str, batch: int, reps: int, 
     if omp == "active":
         env["OMP_WAIT_POLICY"] = "ACTIVE"
     cmd = [sys.executable, __file__, "--worker", "--impl", impl, "--threads", str(threads), "--par", par,
-           "--batch", str(batch), "--reps", str(reps)] + (["--bf16"] if bf16 else []) + data_args
+           "--batch", str(batch), "--reps", str(reps), "--R", str(R)] + (["--bf16"] if bf16 else []) + data_args
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -348,6 +352,7 @@ def main() -> None:
     ap.add_argument("--par", default="shards", help=argparse.SUPPRESS)
     ap.add_argument("--bf16", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--batch", type=int, default=128, help="windows per optimiser step")
+    ap.add_argument("--R", type=int, default=4, help="path-integral passes (R-1 adaptations; the authors' DISH config: 1)")
     ap.add_argument("--reps", type=int, default=4, help="timed steps per round (best counts)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds per configuration")
     ap.add_argument("--inprocess", action="store_true", help="naive / dish / dish-dense / dish-envelope interleaved "
@@ -374,7 +379,8 @@ def main() -> None:
         t = args.threads
         # (impl, threads, parallelism, OMP wait policy); the first row is the named baseline.
         configs = [("naive", t, "intraop", "passive"), ("naive", 1, "intraop", "passive"),
-                   ("dish", t, "shards", "passive"), ("dish", 1, "intraop", "passive"),
+                   ("dish", t, "shards", "passive"), ("dish-threads", t, "shards", "passive"),
+                   ("dish", 1, "intraop", "passive"),
                    ("dish-dense", 1, "intraop", "passive"), ("dish-envelope", t, "shards", "passive"),
                    ("dish-bf16", t, "shards", "passive")]
         if args.full:
@@ -390,14 +396,14 @@ def main() -> None:
         load0 = os.getloadavg()[0]
         for _ in range(args.rounds):
             for c in configs:
-                r = run_sub(c[0], c[1], c[2], c[3], args.batch, args.reps, data_args)
+                r = run_sub(c[0], c[1], c[2], c[3], args.batch, args.reps, data_args, args.R)
                 if c not in best or r["windows_per_s"] > best[c]["windows_per_s"]:
                     best[c] = r
         base = best[configs[0]]
         naive_best = max(r["windows_per_s"] for c, r in best.items() if c[0] == "naive")
         what = f"real windows of {args.rollouts}, weights of {args.model}" if args.model else \
             "standard-normal windows, freshly initialised dish model"
-        print(f"APIAE training step, K=10 n_x=90 L=32 R=4, batch {args.batch} windows, Adam step included "
+        print(f"APIAE training step, K=10 n_x=90 L=32 R={args.R}, batch {args.batch} windows, Adam step included "
               f"(best of {args.rounds} rounds x {args.reps} steps) on {what}; load average "
               f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end")
         print(f"{'impl':15s} {'threads':>7s} {'parallel':>9s} {'omp':>8s} {'step ms':>9s} {'windows/s':>10s} "
@@ -408,7 +414,7 @@ def main() -> None:
                   f"{r['windows_per_s'] / base['windows_per_s']:8.2f} {r['windows_per_s'] / naive_best:13.2f}")
     if args.no_breakdown:
         return
-    out = subprocess.run([sys.executable, __file__, "--breakdown-worker", "--batch", str(args.batch)] + data_args,
+    out = subprocess.run([sys.executable, __file__, "--breakdown-worker", "--batch", str(args.batch), "--R", str(args.R)] + data_args,
                          env=env, capture_output=True, text=True, check=True)
     bd = json.loads(out.stdout.strip().splitlines()[-1])
     print(f"\nbreakdown of one dish step (1 thread, CPU ms of the thread, batch {bd['batch']}; "

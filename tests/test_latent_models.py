@@ -234,3 +234,42 @@ def test_noise_dt_one_is_the_papers_discrete_prior():
     b = DishModel(APIAEConfig(K=6, L=8, R=2, noise_dt=0.1), META, seed=4).elbo_normalised(xn, hh, _gen(3)).elbo
     c = DishModel(APIAEConfig(K=6, L=8, R=2, noise_dt=1.0), META, seed=4).elbo_normalised(xn, hh, _gen(3)).elbo
     assert torch.equal(a, b) and torch.isfinite(c).all() and not torch.allclose(a, c)
+
+
+def test_likelihood_weight_tempers_only_the_reconstruction_term():
+    """apiae.likelihood_weight (the authors' taus): with one particle and no resampling the bound is
+    log p0/q0 - w * sum_k nll_k - control cost, so it is affine in w with slope -sum_k nll_k."""
+    xn, h = torch.randn(3, 6, 7, generator=_gen(1)), torch.randn(3, 5, 1, generator=_gen(2))
+
+    def bound(w: float) -> torch.Tensor:
+        m = DishModel(APIAEConfig(K=6, L=1, R=1, resample=False, likelihood_weight=w), META, seed=4)
+        return m.elbo_normalised(xn, h, _gen(3), keep_path=True)
+
+    full, half, tenth = bound(1.0), bound(0.5), bound(0.1)
+    m = DishModel(APIAEConfig(K=6, L=1, R=1, resample=False), META, seed=4)
+    nll = sum(m.gen.nll(full.last.path[:, :, k], xn[:, k]) for k in range(6)).squeeze(1)  # (3,)
+    torch.testing.assert_close(full.elbo - half.elbo, -0.5 * nll.detach(), rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(full.elbo - tenth.elbo, -0.9 * nll.detach(), rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError):
+        APIAEConfig(likelihood_weight=0.0)
+
+
+def test_command_scale_multiplies_the_command_in_training_and_planning():
+    """apiae.command_scale (the authors' u_ratio): h enters as c * h; the noise keeps its scale."""
+    scaled = DishModel(APIAEConfig(init_sigma=0.5, command_scale=2.0), META, seed=0)
+    plain = DishModel(APIAEConfig(init_sigma=0.5), META, seed=0)
+    z, h, eps = torch.randn(4, 3, generator=_gen(1)), torch.full((4, 1), 0.7), torch.randn(4, 1, generator=_gen(2))
+    with torch.no_grad():
+        torch.testing.assert_close(scaled.step(z, h, eps), plain.step(z, 2 * h, eps))
+    xn, hh = torch.randn(3, 6, 7, generator=_gen(3)), torch.randn(3, 5, 1, generator=_gen(4))
+    a = DishModel(APIAEConfig(K=6, L=8, R=2, command_scale=2.0), META, seed=4).elbo_normalised(xn, hh, _gen(5)).elbo
+    b = DishModel(APIAEConfig(K=6, L=8, R=2), META, seed=4).elbo_normalised(xn, 2 * hh, _gen(5)).elbo
+    torch.testing.assert_close(a, b)
+    from dishctl.planning.planner import folded_dish_dynamics
+
+    with torch.no_grad():
+        folded = folded_dish_dynamics(scaled)
+    assert folded is not None  # the planner's fused step carries the scale, so it is still used
+    za = torch.cat([z, torch.ones(4, 1)], 1)
+    with torch.no_grad():
+        torch.testing.assert_close(folded[0](za, h, eps)[:, :3], scaled.step(z, h, eps))

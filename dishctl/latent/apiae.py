@@ -135,12 +135,13 @@ class DishModel(InternalModel):
         # log q0(z) - log p0(z); the 2 pi terms cancel.
         log_q0 = -0.5 * (eps0 * eps0).sum(-1) - 0.5 * torch.log(var0).sum(-1, keepdim=True)
         log_p0 = -0.5 * (z * z).sum(-1) / cfg.p0_var - 0.5 * n_z * math.log(cfg.p0_var)
-        logw = log_p0 - log_q0 - self.gen.nll(z, xn[:, 0], cfg.grad_row_tol)  # (B, L)
+        lw = cfg.likelihood_weight
+        logw = log_p0 - log_q0 - lw * self.gen.nll(z, xn[:, 0], cfg.grad_row_tol)  # (B, L)
         lse = torch.logsumexp(logw, dim=1)
         bound = lse - log_L
         logw = logw - lse.unsqueeze(1)
         # Inputs and control costs of every step at once: v = h + u + dw/dt enters through sigma(z).
-        v = (h + uff).unsqueeze(1) + dw / nd  # (B, L, K-1, n_u)
+        v = (cfg.command_scale * h + uff).unsqueeze(1) + dw / nd  # (B, L, K-1, n_u)
         u_dw = (uff.unsqueeze(1) * dw).sum(-1)  # (B, L, K-1)
         u_sq = 0.5 * nd * (uff * uff).sum(-1)  # (B, K-1), same for every particle
         ancestors: list[Tensor | None] = []
@@ -150,7 +151,7 @@ class DishModel(InternalModel):
         arange_L = torch.arange(L, device=xn.device).expand(B, L)
         for k in range(K - 1):
             z = self.dyn.euler(z, v[:, :, k], dt)
-            logw = logw - self.gen.nll(z, xn[:, k + 1], cfg.grad_row_tol) - u_dw[:, :, k]
+            logw = logw - lw * self.gen.nll(z, xn[:, k + 1], cfg.grad_row_tol) - u_dw[:, :, k]
             lse = torch.logsumexp(logw, dim=1)
             bound = bound + lse - u_sq[:, k]
             logw = logw - lse.unsqueeze(1)
@@ -291,7 +292,7 @@ class DishModel(InternalModel):
             if T == 1:
                 mu0, var0, _ = self.inf(xn)
                 z = mu0 + var0.sqrt() * torch.randn(L, self.n_z, generator=generator, device=dev)
-                logw = -self.gen.nll(z.unsqueeze(0), xn[:, 0])  # (1, L): condition on the frame
+                logw = -self.cfg.likelihood_weight * self.gen.nll(z.unsqueeze(0), xn[:, 0])  # (1, L): condition on the frame
                 logw = logw - torch.logsumexp(logw, 1, keepdim=True)
                 z_last = z.unsqueeze(0)
             else:
@@ -303,7 +304,9 @@ class DishModel(InternalModel):
     def step(self, state: Tensor, u: Tensor, noise: Tensor | None = None) -> Tensor:
         """z' = z + (A z + b) dt + sigma (h dt + sqrt(dt) noise): state (N, n_z), u = h (N, n_h),
         noise (N, n_h) standard normal (the dw of the SDE divided by sqrt(dt)) or None."""
-        v = u if noise is None else u + noise / math.sqrt(self.noise_dt)
+        v = u * self.cfg.command_scale if self.cfg.command_scale != 1.0 else u
+        if noise is not None:
+            v = v + noise / math.sqrt(self.noise_dt)
         return self.dyn.euler(state, v, self.dt)  # fused z + dt f(z, v): ~3x the unfused planner step
 
     def root_motion(self, state: Tensor) -> Tensor:

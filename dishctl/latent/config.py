@@ -28,6 +28,13 @@ class APIAEConfig(StrictModel):
         "None = dt (the Euler form of the authors' code: dw ~ N(0, dt), so one step's noise is N(0, 1/dt) "
         "against h); 1.0 = the paper's discrete Eq. (prior), z' = f(z) + sigma(z)(h + w), w ~ N(0, I), "
         "where h and the noise have the same scale and a posterior control u costs |u|^2/2 per step.")
+    likelihood_weight: float = Field(
+        1.0, gt=0, le=1, description="Weight of the generative log-likelihood in the particle weights and the "
+        "ELBO (the authors' DISH code: taus = 0.1): below 1 it tempers the reconstruction term, so a posterior "
+        "control u is dearer against it and the prior has to carry the command.")
+    command_scale: float = Field(
+        1.0, gt=0, description="The command enters the SDE as command_scale * h (the authors' DISH code: "
+        "u_ratio = 2.0), in training and in planning alike; the noise keeps its scale.")
     n_linear: int = Field(16, ge=1, description="Linear models mixed by the softmax of the dynamics net.")
     gen_hidden: int = Field(128, gt=0, description="tanh units of the generative net z -> (mean, log-std).")
     rnn_hidden: int = Field(8, gt=0, description="tanh units of the backward inference RNN.")
@@ -95,6 +102,11 @@ class FitLatentConfig(StrictModel):
         "and feature normalisation) instead of a fresh initialisation; no effect at l = 1.")
     num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
                              "shards computed in parallel, one torch intra-op thread each.")
+    shard_workers: Literal["processes", "threads"] = Field(
+        "processes", description="How the num_threads shards of a batch run: in worker processes sharing the "
+        "model's memory (scales with the cores) or in threads of this process (no processes to start; the "
+        "APIAE's small ops serialise on the interpreter lock). The same numbers up to fp32 summation order, so "
+        "not part of the artifact's config hash.")
     device: str = Field("cpu", description="Torch device (cpu, cuda).")
     matmul_precision: Literal["fp32", "bf16"] = Field(
         "fp32", description="CPU fp32 matmuls computed in bf16 by oneDNN (fp32 in/out; ~2x faster matmuls on "

@@ -31,60 +31,10 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.rollouts import EpisodeSequence, WindowSet
+from dishctl.latent.shards import ShardedStep, StepFn, make_step  # noqa: F401  (ShardedStep: re-exported)
 from dishctl.registry import DISH, MODELS
 
 ProgressFn = Callable[..., None]
-
-
-class ShardedStep:
-    """Loss and gradient of a batch, split into `n` shards computed by `n` Python threads.
-
-    Intra-op threading of torch (OpenMP) synchronises at every op; for the APIAE's thousands of
-    mid-sized ops per step that costs more than it gains (and on a virtual machine a sleeping
-    worker can take a whole scheduler tick to wake). Data parallelism over shards with one intra-op
-    thread each keeps every core busy with independent work: torch releases the GIL inside ops and
-    autograd accumulates the shards' gradients into .grad thread-safely. Each shard gets its own
-    generator seeded from the caller's, so results do not depend on thread timing."""
-
-    def __init__(self, n: int, flush_denormal: bool = False):
-        self.n = max(1, int(n))
-        self.flush_denormal = bool(flush_denormal)
-        self.pool = None
-        if self.n > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.pool = ThreadPoolExecutor(self.n, thread_name_prefix="fit-shard")
-
-    def __call__(self, model: InternalModel, batch: "Batch", gen: torch.Generator) -> tuple[float, dict[str, float]]:
-        B = batch.xn.shape[0]
-        n = min(self.n, B)
-        if n == 1 or self.pool is None:
-            loss, stats = model.loss(batch, gen)
-            if not torch.isfinite(loss):
-                return math.nan, stats
-            loss.backward()
-            return loss.item(), stats
-        seeds = torch.randint(0, 2**62, (n,), generator=gen).tolist()
-        bounds = np.linspace(0, B, n + 1).astype(int)
-
-        def work(i: int) -> tuple[float, dict[str, float], float]:
-            torch.set_flush_denormal(self.flush_denormal)  # per thread (MXCSR); see `fit`
-            sl = slice(int(bounds[i]), int(bounds[i + 1]))
-            shard = Batch(batch.xn[sl], batch.h[sl], batch.a_n[sl])
-            w = (sl.stop - sl.start) / B
-            loss, stats = model.loss(shard, torch.Generator().manual_seed(int(seeds[i])))
-            if torch.isfinite(loss):
-                (loss * w).backward()
-            return loss.item(), stats, w
-
-        out = list(self.pool.map(work, range(n)))
-        total = sum(l * w for l, _, w in out)
-        stats = {k: sum(st[k] * w for _, st, w in out) for k in out[0][1]}
-        return total, stats
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown()
 
 
 @dataclass
@@ -260,29 +210,31 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     B = min(cfg.batch_size, len(tr))
     stopped = "epochs"
     t_start = time.perf_counter() - prog.elapsed
-    sharded = ShardedStep(n_shards, flush_denormal=True)
+    sharded = make_step(n_shards, model, cfg.shard_workers, flush_denormal=True)
     start_epoch = prog.epoch
-    for epoch in range(start_epoch, cfg.epochs):
-        _schedule_lr(opt, prog, cfg, epoch)
-        row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device)
-        row["lr"] = prog.lr
-        last = epoch + 1 == cfg.epochs
-        over_time = _over_time(cfg, t_start)
-        converged = False
-        if _evaluation_due(cfg, epoch, start_epoch, last, over_time):
-            best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state, episodes)
-        curve.append(row)
-        if scalars is not None:
-            scalars(row)
-        prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
-        _report_progress(progress, row, epoch, cfg)
-        stop = _stop_reason(converged, over_time)
-        if ckpt is not None and _checkpoint_due(cfg, epoch, last, stop):
-            _save_state(ckpt, model, opt, prog, curve, gen, best_state)
-        if stop:
-            stopped = stop
-            break
-    sharded.close()
+    try:
+        for epoch in range(start_epoch, cfg.epochs):
+            _schedule_lr(opt, prog, cfg, epoch)
+            row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device)
+            row["lr"] = prog.lr
+            last = epoch + 1 == cfg.epochs
+            over_time = _over_time(cfg, t_start)
+            converged = False
+            if _evaluation_due(cfg, epoch, start_epoch, last, over_time):
+                best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state, episodes)
+            curve.append(row)
+            if scalars is not None:
+                scalars(row)
+            prog.epoch, prog.elapsed = epoch + 1, time.perf_counter() - t_start
+            _report_progress(progress, row, epoch, cfg)
+            stop = _stop_reason(converged, over_time)
+            if ckpt is not None and _checkpoint_due(cfg, epoch, last, stop):
+                _save_state(ckpt, model, opt, prog, curve, gen, best_state)
+            if stop:
+                stopped = stop
+                break
+    finally:
+        sharded.close()  # worker processes end with the loop, however it ends
     if best_state is not None and (cfg.early_stop_patience is not None or cfg.select_on != "objective"):
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
@@ -291,8 +243,8 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
 
 
 def _set_threads(cfg: FitLatentConfig) -> int:
-    """Set torch's intra-op threads for this fit; the number of shard threads (see ShardedStep)."""
-    # One intra-op thread per shard thread (see ShardedStep); GPU work is one stream of ops.
+    """Set torch's intra-op threads for this fit; the number of shards (see dishctl.latent.shards)."""
+    # One intra-op thread per shard (see dishctl.latent.shards); GPU work is one stream of ops.
     n_shards = cfg.num_threads if cfg.device == "cpu" else 1
     torch.set_num_threads(1 if n_shards > 1 else cfg.num_threads)
     return n_shards
@@ -394,7 +346,7 @@ def _resume(ckpt: Path | None, model: InternalModel, opt: torch.optim.Optimizer,
     return json.loads(st["curve"]), prog, st.get("best_state") or None
 
 
-def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optimizer, sharded: ShardedStep,
+def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optimizer, sharded: StepFn,
                  gen: torch.Generator, B: int, cfg: FitLatentConfig, epoch: int, device: str) -> dict[str, float]:
     """One pass over the training windows in full batches of B (a non-finite batch is skipped);
     the curve row with the mean training statistics and the throughput."""

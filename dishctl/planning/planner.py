@@ -325,13 +325,16 @@ def folded_dish_dynamics(model: InternalModel):
             or dyn.n_x > dyn.n_linear):
         return None
     n_z, dt, noise_dt = int(dyn.n_x), float(model.dt), float(getattr(model, "noise_dt", model.dt))
+    scale = float(getattr(getattr(model, "cfg", None), "command_scale", 1.0))
     Wg = torch.cat([dyn.gate.weight, dyn.gate.bias[:, None]], 1).t().contiguous()  # (n_z + 1, n_m)
     Mv = dyn.M.view(dyn.n_linear, -1)  # (n_m, P * n_z), P = n_z + 1 + n_v
     W1, b1, w2, b2 = dec
     W1 = torch.cat([W1, b1], 1).contiguous()  # (128, n_z + 1)
 
     def step(za: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        v = u if noise is None else u + noise / math.sqrt(noise_dt)
+        v = u * scale if scale != 1.0 else u
+        if noise is not None:
+            v = v + noise / math.sqrt(noise_dt)
         N = za.shape[0]
         alpha = torch.softmax(torch.mm(za, Wg), dim=-1)  # (N, n_m)
         C = (alpha @ Mv).view(N, -1, n_z)  # (N, P, n_z)

@@ -1,0 +1,250 @@
+"""Data-parallel optimiser steps of an internal model on the CPU: one batch, `n` shards, one
+gradient.
+
+A fit splits each batch into `n` shards (`fit_latent.num_threads`), computes every shard's loss
+and gradient at the same time on its own core with one torch intra-op thread, and sums the
+shard gradients weighted by shard size: the gradient of the whole batch. Each shard draws its
+random numbers from its own generator, seeded from the caller's, so the result does not depend on
+timing, and the two ways of running the shards give the same numbers up to the order of the fp32
+sums:
+
+* `ProcessShardedStep` (`fit_latent.shard_workers: processes`, the default): shard 0 runs in this
+  process, shards 1..n-1 in worker processes started once per fit. The model's parameters and
+  buffers live in shared memory, so the optimiser's in-place update is what the workers compute
+  with at the next step; a worker receives its shard as arrays and writes its gradient into a
+  shared flat buffer. On this machine's two cores two processes ran a 64-window DISH step in 140 ms
+  each, at the same time, where two threads of one process took 197 ms for 128 windows
+  (benchmarks/latent_throughput.py): the APIAE's thousands of small ops per step serialise on the
+  interpreter lock when two threads issue them.
+* `ShardedStep` (`threads`): the shards in Python threads of this process (torch releases the GIL
+  inside ops and autograd accumulates into .grad thread-safely); no processes to start.
+
+A worker that dies or raises makes the step raise a `DataError` naming the shard; `close` (or
+leaving the `with` block, or the fit's end) stops the workers, and a worker whose parent is gone
+exits when its pipe closes.
+"""
+
+from __future__ import annotations
+
+import math
+import traceback
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from dishctl.errors import DataError
+from dishctl.latent.base import InternalModel
+
+
+class StepFn(Protocol):
+    def __call__(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]: ...
+
+    def close(self) -> None: ...
+
+
+def _shard_bounds(B: int, n: int) -> np.ndarray:
+    return np.linspace(0, B, n + 1).astype(int)
+
+
+def _shard(batch: Any, sl: slice) -> Any:
+    return type(batch)(batch.xn[sl], batch.h[sl], batch.a_n[sl])
+
+
+def _local(model: InternalModel, batch: Any, gen: torch.Generator, w: float) -> tuple[float, dict[str, float]]:
+    loss, stats = model.loss(batch, gen)
+    if torch.isfinite(loss):
+        (loss * w if w != 1.0 else loss).backward()
+    return loss.item(), stats
+
+
+class ShardedStep:
+    """Loss and gradient of a batch, split into `n` shards computed by `n` Python threads
+    (see the module docstring); n = 1 is the plain step."""
+
+    def __init__(self, n: int, flush_denormal: bool = False):
+        self.n = max(1, int(n))
+        self.flush_denormal = bool(flush_denormal)
+        self.pool = None
+        if self.n > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(self.n, thread_name_prefix="fit-shard")
+
+    def __call__(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]:
+        B = batch.xn.shape[0]
+        n = min(self.n, B)
+        if n == 1 or self.pool is None:
+            loss, stats = _local(model, batch, gen, 1.0)
+            return (loss if math.isfinite(loss) else math.nan), stats
+        seeds = torch.randint(0, 2**62, (n,), generator=gen).tolist()
+        bounds = _shard_bounds(B, n)
+
+        def work(i: int) -> tuple[float, dict[str, float], float]:
+            torch.set_flush_denormal(self.flush_denormal)  # per thread (MXCSR); see `fit`
+            sl = slice(int(bounds[i]), int(bounds[i + 1]))
+            w = (sl.stop - sl.start) / B
+            loss, stats = _local(model, _shard(batch, sl), torch.Generator().manual_seed(int(seeds[i])), w)
+            return loss, stats, w
+
+        return _combine(list(self.pool.map(work, range(n))))
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+            self.pool = None
+
+
+def _combine(out: list[tuple[float, dict[str, float], float]]) -> tuple[float, dict[str, float]]:
+    total = sum(l * w for l, _, w in out)
+    stats = {k: sum(st[k] * w for _, st, w in out) for k in out[0][1]}
+    return total, stats
+
+
+def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_denormal: bool) -> None:
+    """A worker process: per message (xn, h, a_n, seed, w), the loss of that shard and its gradient
+    times w written into `grad` (flat, shared); replies (loss, stats) or ('error', text)."""
+    from dishctl.latent.train import Batch
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(flush_denormal)
+    params = list(model.parameters())
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if msg is None:
+            return
+        try:
+            xn, h, a_n, seed, w = msg
+            for p in params:
+                p.grad = None
+            batch = Batch(torch.from_numpy(xn), torch.from_numpy(h), torch.from_numpy(a_n))
+            loss, stats = _local(model, batch, torch.Generator().manual_seed(int(seed)), float(w))
+            off = 0
+            for p in params:
+                k = p.numel()
+                if p.grad is None:
+                    grad[off:off + k].zero_()
+                else:
+                    grad[off:off + k].copy_(p.grad.reshape(-1))
+                off += k
+            conn.send((loss, stats))
+        except Exception:  # reported to the parent, which raises
+            conn.send(("error", traceback.format_exc(limit=4)))
+
+
+class ProcessShardedStep:
+    """Loss and gradient of a batch, split into `n` shards: shard 0 here, the others in n-1 worker
+    processes sharing the model's memory (see the module docstring)."""
+
+    def __init__(self, n: int, model: InternalModel, flush_denormal: bool = False):
+        import torch.multiprocessing as mp
+
+        self.n = max(1, int(n))
+        self.flush_denormal = bool(flush_denormal)
+        self.model = model
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        self.grads: list[torch.Tensor] = []
+        if self.n == 1:
+            return
+        model.share_memory()  # in place: the optimiser keeps its parameters, the workers see its updates
+        size = sum(p.numel() for p in model.parameters())
+        ctx = mp.get_context("spawn")  # no fork of a process whose OpenMP pool may be running
+        try:
+            for i in range(1, self.n):
+                grad = torch.zeros(size).share_memory_()
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_shard_worker, args=(child, model, grad, self.flush_denormal),
+                                   name=f"fit-shard-{i}", daemon=True)
+                proc.start()
+                child.close()
+                self.conns.append(parent)
+                self.procs.append(proc)
+                self.grads.append(grad)
+        except Exception:
+            self.close()
+            raise
+
+    def __call__(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]:
+        if model is not self.model:
+            raise ValueError("ProcessShardedStep: called with another model than the one its workers share")
+        B = batch.xn.shape[0]
+        n = min(self.n, B)
+        if n == 1:
+            loss, stats = _local(model, batch, gen, 1.0)
+            return (loss if math.isfinite(loss) else math.nan), stats
+        seeds = torch.randint(0, 2**62, (n,), generator=gen).tolist()
+        bounds = _shard_bounds(B, n)
+        ws = [(int(bounds[i + 1]) - int(bounds[i])) / B for i in range(n)]
+        for i in range(1, n):
+            sl = slice(int(bounds[i]), int(bounds[i + 1]))
+            sh = _shard(batch, sl)
+            self._send(i - 1, (sh.xn.numpy(), sh.h.numpy(), sh.a_n.numpy(), seeds[i], ws[i]))
+        torch.set_flush_denormal(self.flush_denormal)
+        sl0 = slice(int(bounds[0]), int(bounds[1]))
+        out = [(*_local(model, _shard(batch, sl0), torch.Generator().manual_seed(int(seeds[0])), ws[0]), ws[0])]
+        params = list(model.parameters())
+        for i in range(1, n):
+            loss, stats = self._recv(i - 1)
+            out.append((loss, stats, ws[i]))
+            if math.isfinite(loss):
+                off = 0
+                for p in params:
+                    k = p.numel()
+                    g = self.grads[i - 1][off:off + k].view_as(p)
+                    if p.grad is None:
+                        p.grad = g.clone()
+                    else:
+                        p.grad.add_(g)
+                    off += k
+        return _combine(out)
+
+    def _send(self, j: int, msg: Any) -> None:
+        try:
+            self.conns[j].send(msg)
+        except (BrokenPipeError, EOFError, OSError) as e:
+            raise DataError(f"fit shard {j + 1}: its worker process is gone ({type(e).__name__}; exit code "
+                            f"{self.procs[j].exitcode})") from None
+
+    def _recv(self, j: int) -> tuple[float, dict[str, float]]:
+        try:
+            reply = self.conns[j].recv()
+        except (EOFError, OSError):
+            self.procs[j].join(1.0)
+            raise DataError(f"fit shard {j + 1}: its worker process died (exit code {self.procs[j].exitcode})") from None
+        if isinstance(reply, tuple) and len(reply) == 2 and reply[0] == "error":
+            raise DataError(f"fit shard {j + 1} failed in its worker process:\n{reply[1]}")
+        return reply
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(None)
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+        for p in self.procs:
+            p.join(5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join(1.0)
+        for c in self.conns:
+            c.close()
+        self.conns, self.procs, self.grads = [], [], []
+
+    def __enter__(self) -> "ProcessShardedStep":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def make_step(n: int, model: InternalModel, workers: str = "processes", flush_denormal: bool = False) -> StepFn:
+    """The fit's step over n shards: processes (default) or threads."""
+    if workers == "threads" or int(n) <= 1:
+        return ShardedStep(n, flush_denormal)
+    if workers != "processes":
+        raise ValueError(f"shard workers must be 'processes' or 'threads', got {workers!r}")
+    return ProcessShardedStep(n, model, flush_denormal)

@@ -54,7 +54,8 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 
 # Fields added after the shipped reference fits were made, with the defaults those fits behaved as:
 # hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
-_HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective"}
+_HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
+                    "early_stop_on": "select"}
 _APIAE_HASHED_WHEN_SET = {"likelihood_weight": 1.0, "command_scale": 1.0}
 
 
@@ -120,7 +121,7 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
              f"median {m['windows_per_s_median']:.0f} windows/s"]
     if "held_elbo" in m:
         lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1)")
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1){_tempered(fc)}")
     errs = [f"{h}: {m[f'root_err_{h}']:.3f} m (floor {m[f'floor_root_err_{h}']:.3f})" for h in ("1s", "5s")
             if f"root_err_{h}" in m]
     if errs:
@@ -152,6 +153,12 @@ def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool
     return run_stage(STAGE, cfg, store, iteration=iteration, force=force, progress=progress, **opts)
 
 
+def _tempered(fc: Any) -> str:
+    """How to read the ELBO of a fit whose likelihood is tempered (apiae.likelihood_weight < 1)."""
+    w = fc.apiae.likelihood_weight if fc.model == DISH else 1.0
+    return "" if w == 1.0 else f" (likelihood weighted by {w:g}: not comparable with an untempered ELBO)"
+
+
 def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[str, Any], prev: Artifact | None) -> str:
     lines = [
         f"# internal model: {aid}",
@@ -173,7 +180,7 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
     ]
     if "held_elbo" in m:
         lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass)")
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass){_tempered(fc)}")
     for h in ("1s", "5s"):
         if f"root_err_{h}" in m:
             lines.append(f"- open-loop root-position error after {h[:-1]} s on held-out episodes: {m[f'root_err_{h}']:.3f} m "

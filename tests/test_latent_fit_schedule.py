@@ -115,3 +115,28 @@ def test_selection_on_the_open_loop_root_error_keeps_the_weights_that_predict_be
         fit(train, held, cfg, episodes=episode_sequences(SyntheticSystem(n_x=8, seed=1), n=2, T=40))
     with pytest.raises(ValueError, match="needs open_loop_every"):
         _cfg(select_on="root_err_5s")
+
+
+def test_early_stopping_on_the_objective_runs_while_the_elbo_rises_and_keeps_the_selected_weights(data):
+    """`early_stop_on: objective`: the fit stops only after `patience` evaluations without a better
+    held-out ELBO, whatever the selection metric did; the kept weights are still the selection's."""
+    from dishctl.latent.synthetic import episode_sequences
+
+    train, held = data
+    eps = episode_sequences(SyntheticSystem(n_x=8, seed=1), n=3, T=70)
+    common = dict(epochs=40, open_loop_every=1, select_on="root_err_5s", early_stop_patience=2, quality_particles=8)
+    by_sel = fit(train, held, _cfg(**common), episodes=eps)
+    by_obj = fit(train, held, _cfg(early_stop_on="objective", **common), episodes=eps)
+    for res in (by_sel, by_obj):
+        evals = [r for r in res.curve if "held_root_err_5s" in r]
+        assert res.metrics["best_epoch"] == min(evals, key=lambda r: r["held_root_err_5s"])["epoch"]
+    # the objective's own rule: stopped 2 evaluations after its best ELBO (or ran out of epochs)
+    elbos = [r["held_elbo"] for r in by_obj.curve]
+    best_at = max(range(len(elbos)), key=lambda i: elbos[i])
+    assert by_obj.stopped == "epochs" or len(elbos) - 1 - best_at >= 2
+    if by_sel.stopped == "early_stop":  # the selection metric's rule counts its own evaluations
+        sel = [r["held_root_err_5s"] for r in by_sel.curve]
+        assert len(sel) - 1 - min(range(len(sel)), key=lambda i: sel[i]) >= 2
+    assert by_obj.metrics["epochs"] != by_sel.metrics["epochs"] or by_obj.stopped != by_sel.stopped
+    with pytest.raises(ValueError):
+        _cfg(early_stop_on="elbo")

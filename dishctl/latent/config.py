@@ -127,6 +127,10 @@ class FitLatentConfig(StrictModel):
         "objective", description="What chooses the kept weights and drives early stopping: 'objective' = the "
         "held-out objective (DISH: ELBO); 'root_err_5s' = the held-out open-loop root error at 5 s, what the "
         "planner needs (needs open_loop_every; the lr plateau schedule still follows the objective).")
+    early_stop_on: Literal["select", "objective"] = Field(
+        "select", description="What early stopping waits on: 'select' = the selection metric (select_on); "
+        "'objective' = the held-out objective (DISH: ELBO), so the fit runs until the ELBO stops rising while "
+        "the kept weights are still the best by select_on.")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
     plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],

@@ -130,6 +130,7 @@ class _Progress:
     bad_lr: int = 0  # evaluations since the last improvement or lr reduction (plateau schedule)
     best_obj: float = math.nan  # best held-out objective (the lr schedule's); nan: as `best` (older checkpoints)
     n_evals: int = 0  # evaluations so far (open_loop_every counts them)
+    bad_obj: int = 0  # evaluations since the held-out objective last improved (early_stop_on: objective)
 
 
 def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, prog: _Progress,
@@ -405,20 +406,23 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
     if math.isnan(prog.best_obj):  # a checkpoint from before best_obj: `best` was the objective's
         prog.best_obj = prog.best if cfg.select_on == "objective" else math.inf
     if _improves(obj, prog.best_obj, cfg.early_stop_min_delta):
-        prog.best_obj, prog.bad_lr = obj, 0
+        prog.best_obj, prog.bad_lr, prog.bad_obj = obj, 0, 0
     else:
         prog.bad_lr += 1
+        prog.bad_obj += 1
         if cfg.lr_schedule == "plateau" and prog.bad_lr > cfg.lr_patience and prog.lr > cfg.lr_min:
             prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
     sel = obj if cfg.select_on == "objective" else row.get("held_root_err_5s")
-    if sel is None:  # the selection metric is not computed at this evaluation
+    if sel is not None:  # None: the selection metric is not computed at this evaluation
+        if _improves(sel, prog.best, cfg.early_stop_min_delta):
+            prog.best, prog.best_epoch, prog.bad_evals = sel, epoch + 1, 0
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        else:
+            prog.bad_evals += 1
+    elif cfg.early_stop_on == "select":
         return best_state, False
-    if _improves(sel, prog.best, cfg.early_stop_min_delta):
-        prog.best, prog.best_epoch, prog.bad_evals = sel, epoch + 1, 0
-        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    else:
-        prog.bad_evals += 1
-    return best_state, cfg.early_stop_patience is not None and prog.bad_evals >= cfg.early_stop_patience
+    bad = prog.bad_obj if cfg.early_stop_on == "objective" else prog.bad_evals
+    return best_state, cfg.early_stop_patience is not None and bad >= cfg.early_stop_patience
 
 
 # ----------------------------------------------------------------------------- rollouts & plots

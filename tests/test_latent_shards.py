@@ -146,3 +146,21 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     assert hashed(["fit_latent.apiae.likelihood_weight=1.0", "fit_latent.apiae.command_scale=1.0"]) == shipped["config_hash"]
     assert hashed(["fit_latent.apiae.likelihood_weight=0.1"]) != shipped["config_hash"]
     assert hashed(["fit_latent.apiae.command_scale=2.0"]) != shipped["config_hash"]
+
+
+def _make_in_daemon(q):
+    model = SHSModel(BaselineConfig(), META, seed=0)
+    step = make_step(2, model, "processes")
+    q.put(type(step).__name__)
+    step.close()
+
+
+def test_a_daemonic_process_falls_back_to_threads():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_make_in_daemon, args=(q,), daemon=True)
+    p.start()
+    assert q.get(timeout=60) == "ShardedStep"
+    p.join(10)

@@ -242,8 +242,11 @@ class ProcessShardedStep:
 
 
 def make_step(n: int, model: InternalModel, workers: str = "processes", flush_denormal: bool = False) -> StepFn:
-    """The fit's step over n shards: processes (default) or threads."""
-    if workers == "threads" or int(n) <= 1:
+    """The fit's step over n shards: processes (default) or threads (also inside a daemonic process)."""
+    import multiprocessing
+
+    # a daemonic process (e.g. a pool worker) may not start children: its shards run in threads
+    if workers == "threads" or int(n) <= 1 or multiprocessing.current_process().daemon:
         return ShardedStep(n, flush_denormal)
     if workers != "processes":
         raise ValueError(f"shard workers must be 'processes' or 'threads', got {workers!r}")

@@ -11,7 +11,9 @@ it (the state inferred from the last 10 frames, 32 particles, model noise on):
    orders it by h like the walker: about +55 / -3 / -43 deg/s at h = -1 / 0 / +1);
 2. the open-loop root error after 5 s under the *recorded* commands (`dishctl.latent.quality`),
    split by the mean command of the horizon, with the model's mean yaw rate beside the recorded
-   one: a constant offset between them is a drift of the prior, a ratio is a gain error;
+   one: a constant offset between them is a drift of the prior, a ratio is a gain error; and the
+   model's mean yaw rate per start against the best law linear in the mean command (the part of
+   the turn that h explains; what is left depends on the walker's state at the start);
 3. for a DISH model, the posterior control u of the APIAE filter on held-out windows (the
    inference net's feed-forward controls after the R-1 adaptations plus the weighted noise), by
    the window's mean command: u ~ 0 means the prior alone explains the data; u growing with h
@@ -74,6 +76,20 @@ def error_by_command(model, episodes, K=10, S=50, n=32, hop=10, seed=0):
     return np.array(rows)
 
 
+def yaw_against_a_command_law(r: np.ndarray) -> str:
+    """How well the model predicts the recorded mean yaw rate over the 5 s of each start, against
+    the best law linear in the mean command (what a model that knew only h could do): the part of
+    the walker's turn a command explains, and the part that depends on its state at the start."""
+    h, _, ym, yr = r.T
+    A = np.c_[h, np.ones_like(h)]
+    coef = np.linalg.lstsq(A, yr, rcond=None)[0]
+    law = A @ coef
+    rms = lambda d: float(np.sqrt(np.mean(d ** 2)))  # noqa: E731
+    return (f"mean yaw rate over 5 s per start: recorded std {yr.std():.1f} deg/s; the best law in the mean "
+            f"command ({coef[0]:+.1f} deg/s per unit h, {coef[1]:+.1f}) misses it by {rms(yr - law):.1f} rms; "
+            f"the model by {rms(ym - yr):.1f} rms (correlation {np.corrcoef(ym, yr)[0, 1]:.2f})")
+
+
 @torch.no_grad()
 def posterior_control(model, windows, seed=0, max_windows=600):
     """(mean h, mean posterior control u) per held-out window of a DISH model."""
@@ -113,6 +129,7 @@ def main() -> None:
     r = error_by_command(model, eps)
     print(f"5 s open-loop root error {r[:, 1].mean():.3f} m over {len(r)} starts; "
           f"{ {k: round(v, 3) for k, v in open_loop_root_error(model, eps, 10).items()} }")
+    print(yaw_against_a_command_law(r))
     for name, lo, hi in BINS:
         s = (r[:, 0] >= lo) & (r[:, 0] < hi)
         if s.any():

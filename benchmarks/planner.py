@@ -64,6 +64,7 @@ class GivenParticles(torch.nn.Module):
         self.gen = model.gen
         self.dyn = model.dyn  # and its dynamics (planner.folded_dish_dynamics)
         self.noise_dt = model.noise_dt
+        self.cfg = model.cfg  # command_scale, read by the planner's folded step
         for k in ("rm_index", "rm_sign", "x_mean", "x_std"):
             self.__dict__[k] = getattr(model, k)
 
@@ -95,7 +96,9 @@ class FoldedDish(GivenParticles):
         self.b2 = (model.gen.l2.bias.detach()[idx] * scale + model.x_mean[idx] * model.rm_sign)[:, None].contiguous()
 
     def step(self, state, u, noise=None):
-        v = u if noise is None else u + noise / math.sqrt(self.m.dt)
+        v = u * self.m.cfg.command_scale
+        if noise is not None:
+            v = v + noise / math.sqrt(self.m.noise_dt)
         return self.m.dyn.euler(state, v, self.m.dt)
 
     def root_motion(self, state):

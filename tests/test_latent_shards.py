@@ -83,15 +83,45 @@ def test_a_failing_or_dead_worker_is_one_clear_error():
     with ProcessShardedStep(2, model) as step:
         bad = Batch(torch.randn(4, 5, 7), torch.randn(4, 4, 1), torch.zeros(4, 4, 5))
         bad.xn = torch.randn(4, 5, 9)  # the wrong feature count fails inside both shards
-        with pytest.raises(Exception):
+        with pytest.raises((DataError, RuntimeError)):
             step(model, bad, _gen(0))
+        # after a failed step the workers are stopped: no later step reads an old reply
+        with pytest.raises(DataError, match="an earlier step failed"):
+            step(model, _batch(), _gen(0))
+    with ProcessShardedStep(2, model) as step:
         step.procs[0].kill()
         step.procs[0].join(5)
         with pytest.raises(DataError, match="fit shard 1: its worker process"):
             step(model, _batch(), _gen(0))
+        assert not step.procs  # stopped
     with pytest.raises(ValueError, match="another model"):
         with ProcessShardedStep(2, model) as step:
             step(SHSModel(BaselineConfig(), META, seed=1), _batch(), _gen(0))
+
+
+def test_a_parameter_no_shard_reaches_keeps_grad_none_and_bf16_matmuls_run_in_workers():
+    from dishctl.latent.train import matmul_precision
+
+    model = SHSModel(BaselineConfig(), META, seed=0)
+    extra = torch.nn.Parameter(torch.zeros(3))  # reached by no shard's loss
+    model.register_parameter("unused", extra)
+    batch = _batch()
+    ShardedStep(1)(model, batch, _gen(3))
+    g1 = _grads_or_none(model)
+    for mode in ("fp32", "bf16"):
+        model.zero_grad(set_to_none=True)
+        with matmul_precision(mode):
+            with ProcessShardedStep(2, model) as step:
+                step(model, batch, _gen(3))
+        assert model.unused.grad is None
+        tol = dict(rtol=1e-4, atol=1e-5) if mode == "fp32" else dict(rtol=0.05, atol=0.05)
+        for a, p in zip(g1, model.parameters()):
+            if a is not None:
+                torch.testing.assert_close(p.grad, a, **tol)
+
+
+def _grads_or_none(model) -> list[torch.Tensor | None]:
+    return [None if p.grad is None else p.grad.clone() for p in model.parameters()]
 
 
 def test_shard_workers_is_validated():

@@ -101,13 +101,18 @@ def _combine(out: list[tuple[float, dict[str, float], float]]) -> tuple[float, d
     return total, stats
 
 
-def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_denormal: bool) -> None:
+def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_denormal: bool,
+                  matmul_precision: str | None = None) -> None:
     """A worker process: per message (xn, h, a_n, seed, w), the loss of that shard and its gradient
-    times w written into `grad` (flat, shared); replies (loss, stats) or ('error', text)."""
+    times w written into `grad` (flat, shared); replies (loss, stats, which parameters have a
+    gradient) or ('error', text). It computes with the parent's matmul precision."""
     from dishctl.latent.train import Batch
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(flush_denormal)
+    flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    if matmul_precision is not None and flags is not None and hasattr(flags, "fp32_precision"):
+        flags.fp32_precision = matmul_precision
     params = list(model.parameters())
     while True:
         try:
@@ -122,15 +127,14 @@ def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_den
                 p.grad = None
             batch = Batch(torch.from_numpy(xn), torch.from_numpy(h), torch.from_numpy(a_n))
             loss, stats = _local(model, batch, torch.Generator().manual_seed(int(seed)), float(w))
-            off = 0
+            off, has = 0, []
             for p in params:
                 k = p.numel()
-                if p.grad is None:
-                    grad[off:off + k].zero_()
-                else:
+                has.append(p.grad is not None)
+                if p.grad is not None:
                     grad[off:off + k].copy_(p.grad.reshape(-1))
                 off += k
-            conn.send((loss, stats))
+            conn.send((loss, stats, has))
         except Exception:  # reported to the parent, which raises
             conn.send(("error", traceback.format_exc(limit=4)))
 
@@ -153,12 +157,15 @@ class ProcessShardedStep:
         model.share_memory()  # in place: the optimiser keeps its parameters, the workers see its updates
         size = sum(p.numel() for p in model.parameters())
         ctx = mp.get_context("spawn")  # no fork of a process whose OpenMP pool may be running
+        flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+        precision = getattr(flags, "fp32_precision", None)  # fit_latent.matmul_precision, as in this process
+        self.broken: str | None = None
         try:
             for i in range(1, self.n):
                 grad = torch.zeros(size).share_memory_()
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_shard_worker, args=(child, model, grad, self.flush_denormal),
-                                   name=f"fit-shard-{i}", daemon=True)
+                proc = ctx.Process(target=_shard_worker, name=f"fit-shard-{i}", daemon=True,
+                                   args=(child, model, grad, self.flush_denormal, precision))
                 proc.start()
                 child.close()
                 self.conns.append(parent)
@@ -171,6 +178,18 @@ class ProcessShardedStep:
     def __call__(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]:
         if model is not self.model:
             raise ValueError("ProcessShardedStep: called with another model than the one its workers share")
+        if getattr(self, "broken", None):
+            raise DataError(f"fit shards: an earlier step failed ({self.broken}); the workers are stopped")
+        try:
+            return self._step(model, batch, gen)
+        except BaseException as e:
+            # replies of the other workers may still be in flight: stop them all, so no later step
+            # reads an old reply or races a worker still writing its gradient
+            self.broken = type(e).__name__
+            self.close()
+            raise
+
+    def _step(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]:
         B = batch.xn.shape[0]
         n = min(self.n, B)
         if n == 1:
@@ -188,17 +207,18 @@ class ProcessShardedStep:
         out = [(*_local(model, _shard(batch, sl0), torch.Generator().manual_seed(int(seeds[0])), ws[0]), ws[0])]
         params = list(model.parameters())
         for i in range(1, n):
-            loss, stats = self._recv(i - 1)
+            loss, stats, has = self._recv(i - 1)
             out.append((loss, stats, ws[i]))
             if math.isfinite(loss):
                 off = 0
-                for p in params:
+                for p, got in zip(params, has):
                     k = p.numel()
-                    g = self.grads[i - 1][off:off + k].view_as(p)
-                    if p.grad is None:
-                        p.grad = g.clone()
-                    else:
-                        p.grad.add_(g)
+                    if got:  # a parameter no shard reached keeps grad None, as with threads
+                        g = self.grads[i - 1][off:off + k].view_as(p)
+                        if p.grad is None:
+                            p.grad = g.clone()
+                        else:
+                            p.grad.add_(g)
                     off += k
         return _combine(out)
 
@@ -209,7 +229,7 @@ class ProcessShardedStep:
             raise DataError(f"fit shard {j + 1}: its worker process is gone ({type(e).__name__}; exit code "
                             f"{self.procs[j].exitcode})") from None
 
-    def _recv(self, j: int) -> tuple[float, dict[str, float]]:
+    def _recv(self, j: int) -> tuple[float, dict[str, float], list[bool]]:
         try:
             reply = self.conns[j].recv()
         except (EOFError, OSError):

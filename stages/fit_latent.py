@@ -55,19 +55,28 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 # Fields added after the shipped reference fits were made, with the defaults those fits behaved as:
 # hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
 _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
-                    "early_stop_on": "select"}
-_APIAE_HASHED_WHEN_SET = {"likelihood_weight": 1.0, "command_scale": 1.0}
+                    "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0}
+
+
+def _hashed_config(fc: Any) -> dict[str, Any]:
+    """The fit's config as hashed: without the run-length guards and execution choices, and without
+    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as."""
+    out = fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"})
+    for path, default in _HASHED_WHEN_SET.items():
+        *parents, leaf = path.split(".")
+        node, obj = out, fc
+        for name in parents:
+            node, obj = node[name], getattr(obj, name)
+        if getattr(obj, leaf) == default:
+            node.pop(leaf)
+    return out
 
 
 def _prepare(ctx: Ctx) -> Prepared:
     fc = override(ctx.cfg.fit_latent, {"model": _model(ctx.opts), "seed": ctx.seed, "device": ctx.device}, "fit_latent")
     ctx.state["fit"] = fc
-    unset = {k for k, v in _HASHED_WHEN_SET.items() if getattr(fc, k) == v}
-    config: dict[str, Any] = {"fit_latent": fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers", *unset}),
+    config: dict[str, Any] = {"fit_latent": _hashed_config(fc),
               "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
-    for k, v in _APIAE_HASHED_WHEN_SET.items():
-        if getattr(fc.apiae, k) == v:
-            config["fit_latent"]["apiae"].pop(k)
     config["fit_latent"]["epochs"] = fc.epochs
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 

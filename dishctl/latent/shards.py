@@ -43,6 +43,12 @@ class StepFn(Protocol):
     def close(self) -> None: ...
 
 
+def mkldnn_matmul_flags() -> Any:
+    """torch's oneDNN matmul settings (`fp32_precision`), or None on a build without them."""
+    flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    return flags if flags is not None and hasattr(flags, "fp32_precision") else None
+
+
 def _shard_bounds(B: int, n: int) -> np.ndarray:
     return np.linspace(0, B, n + 1).astype(int)
 
@@ -110,8 +116,8 @@ def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_den
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(flush_denormal)
-    flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-    if matmul_precision is not None and flags is not None and hasattr(flags, "fp32_precision"):
+    flags = mkldnn_matmul_flags()
+    if matmul_precision is not None and flags is not None:
         flags.fp32_precision = matmul_precision
     params = list(model.parameters())
     while True:
@@ -152,14 +158,13 @@ class ProcessShardedStep:
         self.conns: list[Any] = []
         self.procs: list[Any] = []
         self.grads: list[torch.Tensor] = []
+        self.broken: str | None = None  # why an earlier step failed (the workers are then stopped)
         if self.n == 1:
             return
         model.share_memory()  # in place: the optimiser keeps its parameters, the workers see its updates
         size = sum(p.numel() for p in model.parameters())
         ctx = mp.get_context("spawn")  # no fork of a process whose OpenMP pool may be running
-        flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-        precision = getattr(flags, "fp32_precision", None)  # fit_latent.matmul_precision, as in this process
-        self.broken: str | None = None
+        precision = getattr(mkldnn_matmul_flags(), "fp32_precision", None)  # fit_latent.matmul_precision here
         try:
             for i in range(1, self.n):
                 grad = torch.zeros(size).share_memory_()
@@ -178,7 +183,7 @@ class ProcessShardedStep:
     def __call__(self, model: InternalModel, batch: Any, gen: torch.Generator) -> tuple[float, dict[str, float]]:
         if model is not self.model:
             raise ValueError("ProcessShardedStep: called with another model than the one its workers share")
-        if getattr(self, "broken", None):
+        if self.broken:
             raise DataError(f"fit shards: an earlier step failed ({self.broken}); the workers are stopped")
         try:
             return self._step(model, batch, gen)

@@ -31,7 +31,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.rollouts import EpisodeSequence, WindowSet
-from dishctl.latent.shards import ShardedStep, StepFn, make_step  # noqa: F401  (ShardedStep: re-exported)
+from dishctl.latent.shards import ShardedStep, StepFn, make_step, mkldnn_matmul_flags  # noqa: F401  (ShardedStep: re-exported)
 from dishctl.registry import DISH, MODELS
 
 ProgressFn = Callable[..., None]
@@ -145,8 +145,8 @@ def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, pr
 @contextlib.contextmanager
 def matmul_precision(mode: str):
     """Temporarily let oneDNN compute fp32 CPU matmuls in bf16 ('bf16'), or keep them exact ('fp32')."""
-    flags = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-    if mode == "fp32" or flags is None or not hasattr(flags, "fp32_precision"):
+    flags = mkldnn_matmul_flags()
+    if mode == "fp32" or flags is None:
         yield
         return
     old = flags.fp32_precision

@@ -212,7 +212,27 @@ class Report:
         lines += self._comp1_table(c1, order)
         lines += ["", "### Comp2: per task (ours / paper)", ""]
         lines += self._comp2_table(c2, order) + [""]
+        lines += self._split_table(c1, c2, order)
         return lines + self._path_figures(c1, order) + [""]
+
+    @staticmethod
+    def _split_table(c1: dict[tuple[str, int], tuple[dict, Artifact]], c2: dict[tuple[str, int, str], tuple[dict, Artifact]],
+                     order: list[tuple[str, int]]) -> list[str]:
+        """ref-true split into its cross-track part (what steering with h corrects) and the walker's
+        pace against the clip's (which h does not command); evaluate artifacts since 2026-12-17."""
+        if not any("ref_cross" in c1[k][0] for k in order):
+            return []
+        rows = []
+        for k in order:
+            row = [model_label(*k)]
+            for got in [c1.get(k)] + [c2.get((k[0], k[1], t)) for t in TASKS]:
+                row += ["–"] * 3 if got is None else [_cell(got[0], m) for m in ("ref_true", "ref_cross", "speed")]
+            rows.append(row)
+        hdr = ["model"] + [f"{t}: {m}" for t in ("all",) + tuple(TASKS) for m in ("ref-true", "cross-track", "speed / clip's")]
+        return ["### ref-true: cross-track error and pace", "",
+                "ref-true is time-indexed: a walker slower than the clip falls behind along the path even when it "
+                "steers onto it. Cross-track = RMS distance from the executed root to the reference path (within "
+                "+-3 s); speed = executed path length over the reference's over the same time.", ""] + _table(hdr, rows) + [""]
 
     @staticmethod
     def _comp_rows(arts: list[Artifact]) -> tuple[dict[tuple[str, int], tuple[dict, Artifact]],
@@ -361,7 +381,7 @@ def _mean_std(xs: list[float], nd: int = 3, signed: bool = False) -> str:
 
 
 def _cell(r: dict, m: str) -> str:
-    if r.get("fell") and m in ("ref_true", "plan_true"):
+    if r.get("fell") and m in ("ref_true", "plan_true", "ref_cross", "speed"):
         return "F"
     v, s = r.get(m), r.get(f"{m}_std")
     if v is None:

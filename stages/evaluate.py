@@ -84,11 +84,11 @@ def _reused(ctx: Ctx, art: Artifact) -> list[Any]:
 def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     import torch
 
-    from dishctl.planning.evaluate import METRICS, humanoid_following, row_label, write_report
+    from dishctl.planning.evaluate import EXTRA_METRICS, METRICS, TRUE_PATH_METRICS, humanoid_following, row_label, write_report
 
     ec, skipped = ctx.state["evaluate"], ctx.state["skipped"]
     torch.set_num_threads(ec.num_threads)
-    env = make_env(ctx.cfg, ec.episode_s)
+    env = make_env(ctx.cfg, ec.episode_s + ec.lead_in_s)
     try:
         report = humanoid_following(ctx.state["models"], env, ctx.state["policies"], ec,
                                     progress=lambda d, t, desc: ctx.progress(d, t, "evaluate", episode=desc))
@@ -98,7 +98,7 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     write_report(report, w.dir, plots=ec.plots)
     w.metrics.update(
         comp1={row_label(r["model"], r["iteration"]):
-               {m: (None if (m in ("ref_true", "plan_true") and r["fell"]) else r[m]) for m in METRICS}
+               {m: (None if (m in TRUE_PATH_METRICS and r["fell"]) else r[m]) for m in METRICS + EXTRA_METRICS}
                | {"falls": r["falls"], "episodes": r["episodes"]}
                | {f"paper_{m}": r[f"paper_{m}"] for m in METRICS if r["in_paper"]} for r in report.comp1()},
         skipped=skipped,
@@ -113,7 +113,7 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
     """Rich tables of Comp1 (averaged over tasks) and Comp2 (per task)."""
     from rich.table import Table
 
-    from dishctl.planning.evaluate import METRICS, fmt_cell
+    from dishctl.planning.evaluate import EXTRA_METRICS, METRICS, fmt_cell
 
     def paper(r: dict, metrics) -> list[str]:
         return ["F" if r.get(f"paper_{m}") is None else f"{r[f'paper_{m}']:.4f}" for m in metrics]
@@ -122,21 +122,23 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
                      "each row above the paper's value")
     t1.add_column("model", no_wrap=True)
     t1.add_column("L", justify="right", no_wrap=True, min_width=1)
-    for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
+    extra = ("ref-true cross-track", "speed / clip's")  # EXTRA_METRICS: ours only, no paper value
+    for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls", *extra):
         t1.add_column(m, justify="right", no_wrap=True)
     for r in comp1:
         it = r.get("iteration", 1)
-        t1.add_row(r["model"], str(it), *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}")
+        t1.add_row(r["model"], str(it), *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}",
+                   *[fmt_cell(r, m) for m in EXTRA_METRICS])
         if r.get("in_paper"):
-            t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "")
+            t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "", "", "")
     t2 = Table(title="Table Comp2: per task (paper's value below each row)")
-    for c in ("model", "L", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls"):
+    for c in ("model", "L", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls", *extra):
         t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True, min_width=1)
     for r in comp2:
         t2.add_row(r["model"], str(r.get("iteration", 1)), r["task"], *[fmt_cell(r, m) for m in METRICS[1:]],
-                   f"{r['falls']}/{r['episodes']}")
+                   f"{r['falls']}/{r['episodes']}", *[fmt_cell(r, m) for m in EXTRA_METRICS])
         if r.get("in_paper"):
-            t2.add_row("[dim]  paper[/dim]", "", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS[1:])], "")
+            t2.add_row("[dim]  paper[/dim]", "", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS[1:])], "", "", "")
     return t1, t2
 
 

@@ -129,3 +129,75 @@ def test_controller_counts_contact_events_not_steps_and_stops_on_fall():
     assert res.fell and np.isclose(res.fall_time, 8 / 30) and len(res.poses) == 9
     m = navigation_metrics(res, load_map("bugtrap"))
     assert m["collisions"] == 2 and np.isclose(m["contact_seconds"], 3 / 30) and m["fell"] and not m["success"]
+
+
+def test_cross_track_and_speed_split_ref_true_into_steering_and_pace():
+    # the walker on the reference's own straight line at 0.8 of its pace: ref_true grows along the
+    # path, the cross-track part stays 0; shifted 0.3 m sideways at full pace: both are 0.3
+    t = np.arange(101) * 0.1
+    ref = np.stack([t, np.zeros_like(t)], axis=1)
+    slow = EpisodeResult(t, np.stack([0.8 * t, np.zeros_like(t), np.zeros_like(t)], axis=1),
+                         np.zeros((100, 1)), np.zeros((11, 3)), np.zeros((10, 1)), [])
+    e = path_errors(slow, ref, 0.1, 0.1)
+    assert e["ref_true"] > 0.9 and np.isclose(e["ref_cross"], 0.0, atol=1e-9) and np.isclose(e["speed"], 0.8)
+    side = EpisodeResult(t, np.stack([t, np.full_like(t, 0.3), np.zeros_like(t)], axis=1),
+                         np.zeros((100, 1)), np.zeros((11, 3)), np.zeros((10, 1)), [])
+    e = path_errors(side, ref, 0.1, 0.1)
+    assert np.isclose(e["ref_true"], 0.3) and np.isclose(e["ref_cross"], 0.3) and np.isclose(e["speed"], 1.0)
+    # a reference that loops back: a point near its far end in space but early in time is not matched to it
+    ang = np.linspace(0.0, 2 * np.pi, 101)
+    loop = np.stack([np.sin(ang), 1.0 - np.cos(ang)], axis=1) * 2.0  # a 2 m circle through the origin, 10 s
+    still = EpisodeResult(t[:11], np.zeros((11, 3)) + [0.0, -0.5, 0.0], np.zeros((10, 1)), np.zeros((2, 3)),
+                          np.zeros((1, 1)), [])
+    assert path_errors(still, loop, 0.1, 0.1)["ref_cross"] > 0.45  # nearest within +-3 s only
+
+
+class _RecordingModel(UnicycleModel):
+    """A unicycle whose inference records how many history frames (and commands) it was given."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def initial_state(self, x_hist, n, generator=None, h_hist=None):
+        self.seen.append((int(x_hist.shape[0]), None if h_hist is None else np.asarray(h_hist).copy()))
+        return super().initial_state(x_hist, n, generator)
+
+
+def test_a_lead_in_history_reaches_the_first_plan_and_is_not_scored():
+    model = _RecordingModel()
+    ref = arc_reference((0, 0, 0), model.speed, 0.0, 8.0, 0.1)
+    plant = UnicyclePlant(model, (0, 0, 0), seed=0)
+    x0 = plant.features()
+    hist = (np.repeat(x0[None], 10, axis=0), np.full((10, 1), 0.7, dtype=np.float32))
+    ctl = HierarchicalController(model, PlannerConfig(n_particles=32, u_bound=1.0))
+    res = ctl.run(plant, TrackingReward(ref, 0.1), 2.0, history=hist)
+    n_first, h_first = model.seen[0]
+    assert n_first == 10 and np.allclose(h_first[:9], 0.7)  # the last row is the command now held
+    assert len(res.features) == len(res.feature_u) + 1 == 21  # only the episode's own frames
+    assert res.t[0] == 0.0 and len(res.poses) == 61
+    plant2 = UnicyclePlant(model, (0, 0, 0), seed=0)
+    model.seen.clear()
+    HierarchicalController(model, PlannerConfig(n_particles=32, u_bound=1.0)).run(plant2, TrackingReward(ref, 0.1), 2.0)
+    assert model.seen[0][0] == 1  # without it the first plan sees the start frame alone
+
+
+def test_lead_in_walks_whole_model_steps_under_the_task_command():
+    from dishctl.planning.evaluate import lead_in
+
+    class Env:
+        dt, h = 1.0 / 30.0, np.array([-1.0])
+
+        def __init__(self):
+            self.k, self.hs = 0, []
+
+        def step(self, a):
+            self.k += 1
+            self.hs.append(float(a[0]))
+            return np.zeros(1), 0.0, False, False, {"features": np.array([self.k], dtype=np.float32)}
+
+    env = Env()
+    obs, info, (x, u) = lead_in(env, lambda o, h: h.copy(), np.zeros(1), {"features": np.array([0.0], dtype=np.float32)}, 1.0, 0.1)
+    assert env.k == 30 and set(env.hs) == {-1.0}  # 10 model steps of 3 control steps, policy fed h = env.h
+    assert x[:, 0].tolist() == [0, 3, 6, 9, 12, 15, 18, 21, 24, 27] and np.all(u == -1.0) and info["features"][0] == 30
+    assert lead_in(Env(), lambda o, h: h, np.zeros(1), {"features": np.zeros(1)}, 0.0, 0.1)[2] is None

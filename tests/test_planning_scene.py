@@ -41,10 +41,10 @@ def test_pybullet_bodies_match_the_planar_signed_distance(client, name):
 
 
 def test_env_reports_contact_with_map_obstacles():
+    from dishctl.planning.scene import attach_map, reset_at
     from dishctl.rl.playback import c_stdout_to_stderr
     from dishctl.sim.config import EnvConfig
     from dishctl.sim.env import HumanoidImitationEnv
-    from dishctl.planning.scene import attach_map, reset_at
 
     spec = parse_map({"bounds": {"x_min": -5, "x_max": 5, "y_min": -5, "y_max": 5}, "start": {"x": 0, "y": 0},
                       "goal": {"x": 4, "y": 0}, "body_radius": 0.0,
@@ -60,5 +60,36 @@ def test_env_reports_contact_with_map_obstacles():
         env.clear_obstacle_bodies()
         reset_at(env, (0.0, 0.0, 0.0), seed=0, task=1, phase=0.0)
         assert not any(env.step(np.zeros(36))[4]["collision"] for _ in range(15))
+    finally:
+        env.close()
+
+
+def test_place_reference_puts_the_clip_on_the_walker_pose():
+    """After a lead-in the evaluation re-places the reference on the walker: its path starts at
+    the walker's planar position, and turns by the walker's heading minus the clip's."""
+    from dishctl.planning.scene import reference_path, reset_at
+    from dishctl.rl.playback import c_stdout_to_stderr
+    from dishctl.sim.config import EnvConfig
+    from dishctl.sim.env import HumanoidImitationEnv
+
+    with c_stdout_to_stderr():
+        env = HumanoidImitationEnv(EnvConfig())
+    try:
+        reset_at(env, (0.0, 0.0, 0.0), seed=0, task=1, phase=0.3)
+        for _ in range(20):  # zero actions: the root drifts off the clip's path
+            info = env.step(np.zeros(36))[4]
+        pose = np.asarray(info["planar_pose"], dtype=float)
+        before = reference_path(env, 2.0)
+        env.place_reference(pose)
+        after = reference_path(env, 2.0)
+        assert np.linalg.norm(after[0] - pose[:2]) < 1e-9 < np.linalg.norm(before[0] - pose[:2]) - 1e-3
+        # the same path, turned: from the clip's heading now to the walker's
+        clip_yaw = env.reference.planar_pose(env.clip_time, None)[2]
+        d = pose[2] - clip_yaw
+        c, s = np.cos(d), np.sin(d)
+        own = np.array([env.reference.planar_pose(env.clip_time + 0.1 * k, None)[:2] for k in range(21)])
+        rel = own - own[0]
+        expect = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], axis=1) + pose[:2]
+        assert np.abs(after - expect).max() < 1e-6
     finally:
         env.close()

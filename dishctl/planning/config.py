@@ -70,6 +70,12 @@ class EvaluateConfig(StrictModel):
     )
     episodes: int = Field(3, gt=0, description="Episodes per (model, task); the tables report mean and spread.")
     episode_s: float = Field(10.0, gt=0, description="Episode length in seconds.")
+    lead_in_s: float = Field(
+        1.0, ge=0, description="Seconds the humanoid walks under the task's own command (the l = 1 high level, "
+        "h = w^T t) before the episode starts, so the first plan infers the state from a full history (1 s = the "
+        "controller's history_steps) rather than the reset frame alone; the reference is then placed on the walker's "
+        "root and heading at the start. Its frames are not scored. Every model gets the same lead-in. "
+        "0 = plan from the reset frame (before 2026-12-17).")
     seed: int = Field(0, description="Base seed; episode e of task t uses seed + 1000 * t + e.")
     recon_window: int = Field(10, gt=0, description="Model steps of open-loop reconstruction per window for the reconstruction RMS.")
     planner: PlannerConfig = Field(

@@ -115,10 +115,16 @@ class HierarchicalController:
         goal_radius: float = 0.0,
         reference: np.ndarray | None = None,
         on_step: Callable[[float, Plant], None] | None = None,
+        history: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> EpisodeResult:
         """Run one episode of `duration` seconds (or until the goal is reached / a fall /
-        a collision, as configured). `reward.at(t)` anchors the reward at each replanning."""
-        ep = _Episode(self, plant, reference)
+        a collision, as configured). `reward.at(t)` anchors the reward at each replanning.
+
+        `history` = (x (T0, n_x), u (T0, n_u)): model-step frames the plant went through before
+        t = 0 (one model step apart, the last one step before the start) and the command applied
+        from each to the next, so the first plans infer the state from a real history instead of
+        the start frame alone; they are not part of the result."""
+        ep = _Episode(self, plant, reference, history)
         for i in range(int(round(duration / ep.cdt))):
             t = i * ep.cdt
             if t + 1e-9 >= ep.next_plan:
@@ -135,12 +141,13 @@ class HierarchicalController:
         nominal = None
         if ep.current is not None and self.pcfg.warm_start:
             nominal = shift_controls(ep.current.u, (t - ep.t_plan) / ep.mdt)
-        T = min(self.ccfg.history_steps, len(ep.feats))
-        x_hist = np.asarray(ep.feats[-T:], dtype=np.float32)  # (T, n_x)
+        feats, feat_u = ep.hist_x + ep.feats, ep.hist_u + ep.feat_u
+        T = min(self.ccfg.history_steps, len(feats))
+        x_hist = np.asarray(feats[-T:], dtype=np.float32)  # (T, n_x)
         h_hist = None
         if self._pass_h:
             # feat_u[j] was applied from feats[j] to feats[j+1]; the last row is unused
-            hu = ep.feat_u[len(ep.feats) - T :] + [ep.u_apply]
+            hu = feat_u[len(feats) - T :] + [ep.u_apply]
             h_hist = np.asarray(hu, dtype=np.float32).reshape(T, ep.n_u)
         t0 = _time.perf_counter()
         ep.current = self.planner.plan(x_hist, ep.poses[-1], reward.at(t), nominal, ep.hold, h_hist)
@@ -190,7 +197,8 @@ class _Episode:
     """What one `HierarchicalController.run` accumulates: poses, commands, features (every model
     step) with the commands applied over them, contacts, plans, and the plan in force."""
 
-    def __init__(self, ctrl: HierarchicalController, plant: Plant, reference: np.ndarray | None):
+    def __init__(self, ctrl: HierarchicalController, plant: Plant, reference: np.ndarray | None,
+                 history: tuple[np.ndarray, np.ndarray] | None = None):
         self.plant = plant
         self.cdt, self.mdt = float(plant.control_dt), float(ctrl.model.dt)
         self.steps_per_model = max(1, int(round(self.mdt / self.cdt)))
@@ -214,6 +222,16 @@ class _Episode:
         self.next_plan = 0.0
         self.u_apply = np.zeros(n_u, dtype=np.float32)
         self.plan_s = 0.0
+        # frames before t = 0 (only read by the planner's inference) and the commands between them
+        self.hist_x: list[np.ndarray] = []
+        self.hist_u: list[np.ndarray] = []
+        if history is not None:
+            hx, hu = np.asarray(history[0], dtype=np.float32), np.asarray(history[1], dtype=np.float32).reshape(-1, n_u)
+            if hx.shape[0] != hu.shape[0]:
+                raise ValueError(f"history: {hx.shape[0]} frames but {hu.shape[0]} commands (one per frame: to the next)")
+            self.hist_x, self.hist_u = list(hx), list(hu)
+            if len(hu):
+                self.u_apply = hu[-1].copy()
 
     def result(self) -> EpisodeResult:
         res, n_u = self.res, self.n_u

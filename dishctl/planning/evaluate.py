@@ -8,6 +8,10 @@ replanning at 1 Hz. Per episode we measure (metres, RMS over time):
     ref_true   |p_ref(t) - p_true(t)| over the executed episode
     plan_ref   |p_plan_i(t_i + k dt) - p_ref(t_i + k dt)| over every plan i, k = 1..K_plan
     plan_true  |p_plan_i(t_i + k dt) - p_true(t_i + k dt)| where the executed path exists
+    ref_cross  the cross-track part of ref_true: distance from p_true(t) to the reference path (its
+               part within +-3 s of t), what steering can correct; the rest of ref_true is along the
+               path, the walker early or late on the clip's own speed (h only steers)
+    speed      executed path length over the reference's over the same time (1 = the clip's pace)
     recon      open-loop reconstruction of the model features along the episode: from the
                model's inferred state at the start of each window of W model steps, the model is
                stepped with the commands (or actions) that were applied and decoded; RMS over the
@@ -41,6 +45,8 @@ from dishctl.planning.rewards import TrackingReward
 from dishctl.registry import DISH, SAS, SHS, ZAZ, task_index
 
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
+EXTRA_METRICS = ("ref_cross", "speed")  # ours only: no paper value
+CROSS_WINDOW_S = 3.0  # ref_cross looks for the nearest reference point within +-this of t
 
 # The paper's Table Comp1 (averages over the three tasks) and Table Comp2 (per task), metres;
 # keyed by (model, iteration); None where the paper reports F (the humanoid kept falling).
@@ -87,6 +93,10 @@ def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: fl
     t_ref = np.arange(ref.shape[0]) * ref_dt
     d = _interp_path(t_true, t_ref, ref) - p_true
     out = {"ref_true": float(np.sqrt(np.mean(np.sum(d * d, axis=1))))}
+    out["ref_cross"] = _cross_track_rms(t_true, p_true, t_ref, ref)
+    # the reference over the executed time span [0, t_end]
+    ref_len = _path_length(_interp_path(np.concatenate([t_ref[t_ref < t_true[-1]], t_true[-1:]]), t_ref, ref))
+    out["speed"] = _path_length(p_true) / ref_len if ref_len > 1e-9 else float("nan")
     e_ref, e_true = [], []
     for pr in res.plans:
         K = pr.path.shape[0] - 1
@@ -99,6 +109,30 @@ def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: fl
     out["plan_ref"] = float(np.sqrt(np.mean(np.concatenate(e_ref)))) if e_ref else float("nan")
     out["plan_true"] = float(np.sqrt(np.mean(np.concatenate(e_true)))) if e_true else float("nan")
     return out
+
+
+def _path_length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def _cross_track_rms(t_true: np.ndarray, p_true: np.ndarray, t_ref: np.ndarray, ref: np.ndarray,
+                     window_s: float = CROSS_WINDOW_S) -> float:
+    """RMS over t of the distance from p_true(t) to the reference polyline restricted to the
+    segments whose times lie within +-window_s of t (so a path that loops back on itself is not
+    matched to a part the walker is nowhere near in time)."""
+    a, b = ref[:-1], ref[1:]  # segments (S, 2)
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    ta, tb = t_ref[:-1], t_ref[1:]
+    sq = np.empty(len(t_true))
+    for i, (t, p) in enumerate(zip(t_true, p_true)):
+        m = (tb >= t - window_s) & (ta <= t + window_s)
+        if not m.any():
+            m = np.ones_like(m)
+        s = np.clip(np.sum((p - a[m]) * ab[m], axis=1) / L2[m], 0.0, 1.0)
+        q = a[m] + s[:, None] * ab[m]
+        sq[i] = float(np.min(np.sum((q - p) ** 2, axis=1)))
+    return float(np.sqrt(np.mean(sq)))
 
 
 @torch.no_grad()
@@ -150,6 +184,8 @@ class EpisodeMetrics:
     plan_seconds: float
     n_plans: int
     iteration: int = 1
+    ref_cross: float = float("nan")
+    speed: float = float("nan")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -169,7 +205,7 @@ class EvaluationReport:
         rows = [e for e in self.episodes if e.model == model and (task is None or e.task == task)
                 and (iteration is None or e.iteration == iteration)]
         out: dict = {"episodes": len(rows), "falls": int(sum(e.fell for e in rows))}
-        for m in METRICS:
+        for m in METRICS + EXTRA_METRICS:
             v = np.array([getattr(e, m) for e in rows], dtype=float)
             v = v[np.isfinite(v)]
             out[m] = float(v.mean()) if v.size else float("nan")
@@ -210,9 +246,14 @@ class EvaluationReport:
         return out
 
 
+TRUE_PATH_METRICS = ("ref_true", "plan_true", "ref_cross", "speed")  # measured on the executed path: F if it fell
+
+
 def fmt_cell(row: dict, metric: str) -> str:
     """'mean ± std', or 'F' for a trajectory measured on the humanoid in a cell where it fell."""
-    if metric in ("ref_true", "plan_true") and row["fell"]:
+    if metric not in row:
+        return "-"  # a table written before the metric existed
+    if metric in TRUE_PATH_METRICS and row["fell"]:
         return "F"
     v, s = row[metric], row[metric + "_std"]
     return "nan" if not np.isfinite(v) else f"{v:.4f}±{s:.4f}"
@@ -225,15 +266,17 @@ def run_following_episode(
     ref_dt: float,
     cfg: EvaluateConfig,
     generator: torch.Generator,
+    history: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EpisodeResult:
-    """One trajectory-following episode of cfg.episode_s seconds on an already reset plant."""
+    """One trajectory-following episode of cfg.episode_s seconds on an already reset plant
+    (`history`: the lead-in's frames and commands, see `HierarchicalController.run`)."""
     ccfg = cfg.controller
     if model.control == "a" and not ccfg.apply_sequence:
         # action-searching models plan a sequence of actions, not a command held for 1 s
         ccfg = ccfg.model_copy(update={"apply_sequence": True})
     ctl = HierarchicalController(model, cfg.planner, ccfg, generator)
     reward = TrackingReward(reference, ref_dt, model.dt)
-    res = ctl.run(plant, reward, cfg.episode_s, reference=reference)
+    res = ctl.run(plant, reward, cfg.episode_s, reference=reference, history=history)
     res.info["ref_dt"] = float(ref_dt)
     return res
 
@@ -259,9 +302,10 @@ def evaluate_following(
     """Run cfg.episodes episodes of every (model, task). A key of `models` is a model name
     (iteration 1) or (name, iteration): one table row each.
 
-    `make_plant(model_key, task, seed) -> (plant, reference (R, 2), ref_dt)` resets a plant for
-    the task at the start of an episode and gives the task's reference root path from t = 0
-    (at least episode_s + K_plan dt long). Episode e of task t uses seed cfg.seed + 1000 t + e.
+    `make_plant(model_key, task, seed) -> (plant, reference (R, 2), ref_dt[, history])` resets a
+    plant for the task at the start of an episode and gives the task's reference root path from
+    t = 0 (at least episode_s + K_plan dt long), and optionally the frames of a lead-in before
+    t = 0 (see `HierarchicalController.run`). Episode e of task t uses seed cfg.seed + 1000 t + e.
     """
     report = EvaluationReport([])
     total = len(models) * len(cfg.tasks) * cfg.episodes
@@ -270,8 +314,10 @@ def evaluate_following(
         for task in cfg.tasks:
             for e in range(cfg.episodes):
                 seed = cfg.seed + 1000 * task_index(task) + e
-                plant, ref, ref_dt = make_plant(name, task, seed)
-                res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed))
+                started = make_plant(name, task, seed)
+                plant, ref, ref_dt = started[:3]
+                history = started[3] if len(started) > 3 else None
+                res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed), history)
                 m, it = row_key(name)
                 report.episodes.append(episode_metrics(m, task, e, seed, model, res, ref_dt, cfg, iteration=it))
                 report.results[(m, task, e, it)] = res
@@ -293,12 +339,12 @@ def write_report(report: EvaluationReport, out_dir: str | Path, plots: bool = Tr
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
             for r in rows:
-                w.writerow({k: ("F" if ((k in ("ref_true", "plan_true") and r.get("fell"))
+                w.writerow({k: ("F" if ((k in TRUE_PATH_METRICS and r.get("fell"))
                                         or (k.startswith("paper_") and r.get("in_paper") and r.get(k) is None))
                                 else r.get(k)) for k in keys})
         files[name] = p
 
-    stat_keys = [k for m in METRICS for k in (m, m + "_std")]
+    stat_keys = [k for m in METRICS + EXTRA_METRICS for k in (m, m + "_std")]
     write_csv("comp1.csv", report.comp1(), ["model", "iteration", "episodes", "falls", *stat_keys,
                                              *(f"paper_{m}" for m in METRICS)])
     write_csv("comp2.csv", report.comp2(), ["model", "iteration", "task", "episodes", "falls", *stat_keys,
@@ -370,20 +416,47 @@ def humanoid_following(
 ) -> EvaluationReport:
     """`evaluate_following` on the physics humanoid: each episode resets `env` (a
     `HumanoidImitationEnv`) on the task's clip at planar pose (0, 0, 0) and a start phase drawn
-    from the episode seed; the reference is that clip's root path from there. Command-searching
-    models drive pi(a|s,h) = `policy` (or `policy[key]`, per models key: each iteration's model
-    with its own iteration's policy); action-searching ones (sas', zaz') apply their actions."""
+    from the episode seed, and the humanoid walks `cfg.lead_in_s` under pi(a|s,h) at the task's own
+    command (env.h after the reset: the l = 1 high level w^T t); the reference is then the clip's
+    root path from there, placed on the walker's planar pose. Command-searching models drive
+    pi(a|s,h) = `policy` (or `policy[key]`, per models key: each iteration's model with its own
+    iteration's policy); action-searching ones (sas', zaz') apply their actions."""
     from dishctl.planning.scene import HumanoidPlant, reference_path, reset_at
 
     ref_dt = 0.1
     ref_len = cfg.episode_s + cfg.planner.horizon * ref_dt + 1.0
 
-    def make_plant(name: str | tuple[str, int], task: str, seed: int) -> tuple[Plant, np.ndarray, float]:
+    def make_plant(name: str | tuple[str, int], task: str, seed: int):
         phase = float(np.random.default_rng(seed).random())
         obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=task_index(task), phase=phase)
-        ref = reference_path(env, ref_len, ref_dt)
-        control = models[name].control
+        model = models[name]
         act = policy[name] if isinstance(policy, dict) else policy
-        return HumanoidPlant(env, act if control == "h" else None, obs, info, control=control), ref, ref_dt
+        obs, info, history = lead_in(env, act, obs, info, cfg.lead_in_s, model.dt)
+        if history is not None:
+            env.place_reference(info["planar_pose"])
+        ref = reference_path(env, ref_len, ref_dt)
+        control = model.control
+        plant = HumanoidPlant(env, act if control == "h" else None, obs, info, control=control)
+        return plant, ref, ref_dt, history
 
     return evaluate_following(models, make_plant, cfg, progress)
+
+
+def lead_in(env, act: Callable[[np.ndarray, np.ndarray], np.ndarray], obs: np.ndarray, info: dict, seconds: float,
+            model_dt: float) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
+    """Walk a reset humanoid env for `seconds` (rounded to whole model steps) under pi(a|s,h) =
+    `act` at its present command env.h. Returns the last (obs, info) and the history the
+    controller takes: the model-step frames before the present one and the command applied from
+    each to the next (None for 0 s). A fall during it shows in the episode's first step."""
+    spm = max(1, int(round(model_dt / env.dt)))
+    n_model = int(round(seconds / model_dt))
+    if n_model <= 0:
+        return obs, info, None
+    h = np.asarray(env.h, dtype=np.float32).reshape(-1)
+    frames = [np.asarray(info["features"], dtype=np.float32).copy()]
+    for i in range(n_model * spm):
+        obs, _, _, _, info = env.step(act(obs, h))
+        if (i + 1) % spm == 0:
+            frames.append(np.asarray(info["features"], dtype=np.float32).copy())
+    x = np.stack(frames[:-1])  # the last frame is the episode's first
+    return obs, info, (x, np.repeat(h[None], len(x), axis=0))

@@ -240,6 +240,12 @@ class HumanoidImitationEnv(gym.Env):
         outer = CycleTransform(float(dyaw), b - quat_rotate(quat_about_y(float(dyaw)), a))
         self._placement = outer.compose(self._placement or CycleTransform.identity())
 
+    def place_reference(self, planar_pose) -> None:
+        """Re-place the reference so that at the current clip time its root is at planar pose
+        (X, Y, yaw) (as reset's planar_pose does at the start time), e.g. the character's own
+        info['planar_pose'] to start a task where the character is now."""
+        self._placement = placement_for(self.reference, self.clip_time, *map(float, planar_pose))
+
     def _sync_reference(self, pos: bool, rot: bool) -> None:
         """DeepMimic's SyncKinCharNewCycle: the reference's root moved horizontally onto the
         character's (pos) and turned to its heading (rot), at the current clip time."""

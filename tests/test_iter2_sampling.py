@@ -69,6 +69,58 @@ def test_reference_path_cache_equals_reference_path_across_cycles_and_switches()
     env.close()
 
 
+def test_the_walker_placed_reference_starts_on_the_character_pose():
+    """`CommandPlannerConfig.reference = 'walker'` (the default): the path the planner follows at a
+    replanning is the clip's from now, moved rigidly so it starts at the character's planar pose
+    with its heading; 'env' is the env's placement (re-placed only at cycle starts)."""
+    from dishctl.planning.commander import TaskPathCommander
+    from dishctl.rl.envs import make_env
+
+    assert CommandPlannerConfig().reference == "walker"
+    env = make_env(SPEC)
+    obs, info = env.reset(seed=1, options={"task": 0, "phase": 0.3})
+    for _ in range(20):  # zero actions: the character drifts off the clip
+        obs, _, _, _, info = env.step(np.zeros(36))
+    pose = np.asarray(info["planar_pose"], dtype=float)
+    cache = ReferencePathCache()
+    env_path, on = cache(env, 2.0, 0.1), cache(env, 2.0, 0.1, on_pose=pose)
+    assert np.linalg.norm(on[0] - pose[:2]) < 1e-9 < np.linalg.norm(env_path[0] - pose[:2]) - 1e-3
+    # the same shape, turned by the character's heading minus the clip's
+    d = pose[2] - env.reference.planar_pose(env.clip_time, None)[2]
+    own = np.array([env.reference.planar_pose(env.clip_time + 0.1 * k, None)[:2] for k in range(21)])
+    rel = own - own[0]
+    c, sn = np.cos(d), np.sin(d)
+    np.testing.assert_allclose(on, np.stack([c * rel[:, 0] - sn * rel[:, 1], sn * rel[:, 0] + c * rel[:, 1]], 1) + pose[:2], atol=1e-6)
+
+    class Spy:
+        def __init__(self, plan):
+            self.plan_fn, self.rewards = plan, []
+
+        def plan(self, x, p, reward, *a):
+            self.rewards.append(reward)
+            return self.plan_fn(x, p, reward, *a)
+
+    for mode, expect in (("walker", on), ("env", env_path)):
+        spec = planner_spec_with(mode)
+        cmd = TaskPathCommander(spec, 1, env.dt)
+        spy = Spy(cmd.planner.plan)
+        cmd.planner = spy  # type: ignore[assignment]
+        cmd.start(0, env, info)
+        np.testing.assert_allclose(spy.rewards[0].ref[:21], expect, atol=1e-6)
+    env.close()
+
+
+def planner_spec_with(reference: str) -> CommandPlannerSpec:
+    import tempfile
+    from pathlib import Path
+
+    meta = ModelMeta("vel90", n_features("vel90"), root_motion_index("vel90").tolist(), root_motion_sign("vel90").tolist())
+    path = Path(tempfile.mkdtemp()) / "model.pt"
+    DishModel(APIAEConfig(), meta, seed=0).save(path)
+    cfg = CommandPlannerConfig(reference=reference, planner=PlannerConfig(n_particles=8, n_infer=4, horizon=20, u_bound=U_BOUND, n_paths_kept=0))
+    return CommandPlannerSpec.from_file(path, cfg)
+
+
 def test_planner_commands_h_in_the_worker_at_resets_and_at_1hz(planner_spec, params):
     w = worker(planner_spec)
     w.reseed(0)

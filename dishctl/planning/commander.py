@@ -17,10 +17,14 @@ env, the history of model features and commands the model's inference reads:
     h = commander.after_step(e, env, info, h)    after every env step: a new h, or None (hold)
     h = commander.task_switched(e, env, info)    after env.switch_task: replans for the new task
 
-The reference the planner follows at a replanning is the env's own placement of the task's clip
-from the present clip time on (`scene.reference_path`): the path the imitation reward compares the
-character against, re-placed on the character at each cycle start (DeepMimic's sync), so the
-planner's target and the imitation target coincide.
+The reference the planner follows at a replanning is the task clip's root path from the present
+clip time on, placed on the character's present planar pose (`reference: walker`, the default):
+the plan then asks for the clip's curvature from where the character is, and h stays near the
+l = 1 command w^T t. `reference: env` follows the env's own placement (the imitation reward's
+target, re-placed on the character's position at each cycle start, its heading never): a
+character whose heading lags the clip's then gets a path pointing off its heading, and the plans
+saturate h and overshoot (left task: plan-ref 0.51 m against 0.17 m, h at the clamp 35% of the
+time against 5%; benchmarks/commander_reference.py).
 
 Cost (benchmarks/planner_sampling.py): a replanning is the reference path (cached by time, so only
 the newest second is computed), the model's inference of z_1 from the last `history_steps` frames
@@ -160,10 +164,11 @@ class TaskPathCommander:
             cur = np.zeros(n_u, np.float32) if h_now is None else np.asarray(h_now, np.float32).reshape(-1)
             h_hist = np.asarray(st.feat_h[len(st.feat_h) - (T - 1):] + [cur] if T > 1 else [cur],
                                 dtype=np.float32).reshape(T, n_u)
-        ref = self.ref_paths[e](env, self.horizon_s + mdt, mdt)  # (K+2, 2) from now, as the env placed it
+        pose = np.asarray(info["planar_pose"], dtype=np.float64)
+        # (K+2, 2) from now: on the character's pose, or as the env placed it (config.reference)
+        ref = self.ref_paths[e](env, self.horizon_s + mdt, mdt, on_pose=pose if self.cfg.reference == "walker" else None)
         t_ref = time.perf_counter() - t0
         reward = TrackingReward(ref, mdt, mdt)
-        pose = np.asarray(info["planar_pose"], dtype=np.float64)
         st.plan = self.planner.plan(x_hist, pose, reward, nominal, self.hold, h_hist)
         st.k_plan = st.k
         K = st.plan.path.shape[0] - 1

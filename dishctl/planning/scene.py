@@ -137,7 +137,9 @@ class ReferencePathCache:
         self._pts: dict[int, tuple[float, float]] = {}
         self.computed = 0  # reference frames evaluated (for tests and profiles)
 
-    def __call__(self, env, duration: float, dt: float = 0.1) -> np.ndarray:
+    def __call__(self, env, duration: float, dt: float = 0.1, on_pose=None) -> np.ndarray:
+        """The path from env.clip_time, as the env placed it, or (on_pose = planar (X, Y, yaw))
+        placed so that it starts there with that heading (`kinematics.placement_for`)."""
         ref = env.reference
         if ref is not self._ref or len(self._pts) > self.max_points:
             self._ref, self._pts = ref, {}
@@ -152,7 +154,12 @@ class ReferencePathCache:
                 xy = self._pts[key] = tuple(ref.planar_pose(t, None)[:2])
                 self.computed += 1
             out[k] = xy
-        placement = getattr(env, "_placement", None)  # see reference_path
+        if on_pose is not None:
+            from dishctl.sim.kinematics import placement_for
+
+            placement = placement_for(ref, t0, *map(float, on_pose))
+        else:
+            placement = getattr(env, "_placement", None)  # see reference_path
         if placement is None:
             return out
         # x -> R_y(yaw) x + offset in the world is (X, Y) -> R(yaw) (X, Y) + (ox, -oz) in the plane

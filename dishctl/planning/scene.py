@@ -9,7 +9,7 @@ with the env so contact is reported as info['collision'] and the humanoid physic
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import pybullet as pb
@@ -154,12 +154,11 @@ class ReferencePathCache:
                 xy = self._pts[key] = tuple(ref.planar_pose(t, None)[:2])
                 self.computed += 1
             out[k] = xy
+        placement: Any = getattr(env, "_placement", None)  # see reference_path
         if on_pose is not None:
             from dishctl.sim.kinematics import placement_for
 
             placement = placement_for(ref, t0, *map(float, on_pose))
-        else:
-            placement = getattr(env, "_placement", None)  # see reference_path
         if placement is None:
             return out
         # x -> R_y(yaw) x + offset in the world is (X, Y) -> R(yaw) (X, Y) + (ox, -oz) in the plane

@@ -2,7 +2,7 @@
 task clip or the clip placed on the character's present pose (`CommandPlannerConfig.reference`).
 
     nice -n 19 .venv/bin/python benchmarks/commander_reference.py [--policy PATH] [--model PATH]
-        [--tasks 0,2] [--seeds 3] [--seconds 20] [--out results.json]
+        [--tasks 0,1,2] [--seeds 3] [--seconds 20] [--modes env,synced,walker] [--out results.json]
 
 For each task and seed, one env runs the policy without exploration noise for --seconds, its h
 planned at 1 Hz by `TaskPathCommander` exactly as in iteration-2 sampling, once per reference mode,
@@ -29,9 +29,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--policy", default="artifacts/reference/iter-1/imitate/latest.pt")
     ap.add_argument("--model", default="artifacts/reference/iter-1/fit-latent-dish/model.pt")
-    ap.add_argument("--tasks", default="0,2")
+    ap.add_argument("--tasks", default="0,1,2")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--modes", default="env,synced,walker")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
         clip = env.references[task]
         ys = np.unwrap([clip.planar_pose(t, None)[2] for t in np.arange(0.0, 10.0, 0.1)])
         clip_rate = float(np.degrees((ys[-1] - ys[0]) / 9.9))
-        for mode in ("env", "walker"):
+        for mode in a.modes.split(","):
             pc = CommandPlannerConfig(reference=mode)
             cmd = TaskPathCommander(CommandPlannerSpec.from_file(a.model, pc), 1, env.dt, seed=0)
             hs_all, rates, rot, falls = [], [], [], 0

@@ -162,8 +162,8 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     shipped = ArtifactStore(repo / "artifacts").get("reference/iter-2/fit-latent-dish", check=False).manifest
     # its command (artifacts/reference/README.md)
     base = ["run=reference", "fit_latent.apiae.noise_dt=10", "fit_latent.open_loop_every=1",
-            "fit_latent.select_on=root_err_5s", "fit_latent.early_stop_patience=15", "fit_latent.num_threads=2",
-            "fit_latent.max_seconds=600"]
+            "fit_latent.select_on=root_err_5s", "fit_latent.early_stop_on=objective", "fit_latent.early_stop_patience=8",
+            "fit_latent.early_stop_min_delta=0.002", "fit_latent.num_threads=2", "fit_latent.max_seconds=1200"]
 
     def hashed(extra):
         cfg = load_run_config(repo / "configs" / "humanoid.yaml", base + extra)

@@ -21,10 +21,11 @@ The reference the planner follows at a replanning is the task clip's root path f
 clip time on, placed on the character's present planar pose (`reference: walker`, the default):
 the plan then asks for the clip's curvature from where the character is, and h stays near the
 l = 1 command w^T t. `reference: env` follows the env's own placement (the imitation reward's
-target, re-placed on the character's position at each cycle start, its heading never): a
-character whose heading lags the clip's then gets a path pointing off its heading, and the plans
-saturate h and overshoot (left task: plan-ref 0.51 m against 0.17 m, h at the clamp 35% of the
-time against 5%; benchmarks/commander_reference.py).
+target, re-placed on the character's position at each cycle start, its heading never): up to a
+cycle old, it starts off the character, and the plans saturate h and overshoot (left task:
+plan-ref 0.54 m against 0.17 m, h at the clamp 35% of the time against 5%; on the straight task
+both episodes failed; benchmarks/commander_reference.py). `synced` re-places it on the character's
+position at the replanning but keeps the env's heading (in between: 0.27 m, 32%).
 
 Cost (benchmarks/planner_sampling.py): a replanning is the reference path (cached by time, so only
 the newest second is computed), the model's inference of z_1 from the last `history_steps` frames
@@ -148,6 +149,11 @@ class TaskPathCommander:
             return self._replan(e, env, info, warm=True, h_now=h_applied)
         return None
 
+    @staticmethod
+    def _env_heading(env) -> float:
+        """The heading of the clip's root now, as the env placed it (the imitation target's)."""
+        return float(env.reference.planar_pose(env.clip_time, getattr(env, "_placement", None))[2])
+
     # ---------------------------------------------------------------- planning
     def _replan(self, e: int, env, info: dict, warm: bool, h_now: np.ndarray | None = None) -> np.ndarray:
         t0, c0 = time.perf_counter(), time.process_time()
@@ -166,7 +172,13 @@ class TaskPathCommander:
                                 dtype=np.float32).reshape(T, n_u)
         pose = np.asarray(info["planar_pose"], dtype=np.float64)
         # (K+2, 2) from now: on the character's pose, or as the env placed it (config.reference)
-        ref = self.ref_paths[e](env, self.horizon_s + mdt, mdt, on_pose=pose if self.cfg.reference == "walker" else None)
+        mode = self.cfg.reference
+        on_pose = None
+        if mode == "walker":
+            on_pose = pose
+        elif mode == "synced":  # DeepMimic's cycle-start sync (position, not heading), done now
+            on_pose = np.array([pose[0], pose[1], self._env_heading(env)])
+        ref = self.ref_paths[e](env, self.horizon_s + mdt, mdt, on_pose=on_pose)
         t_ref = time.perf_counter() - t0
         reward = TrackingReward(ref, mdt, mdt)
         st.plan = self.planner.plan(x_hist, pose, reward, nominal, self.hold, h_hist)

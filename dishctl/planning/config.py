@@ -129,11 +129,14 @@ class CommandPlannerConfig(StrictModel):
     )
     replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
     history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")
-    reference: Literal["walker", "env"] = Field(
-        "walker", description="Where the followed reference path starts at each replanning: 'walker' = the task clip's path "
-        "from the present clip time, placed on the character's present planar pose (position and heading), so the plan "
-        "follows the clip's curvature from where the character is; 'env' = the env's own placement of the clip (the "
-        "imitation reward's, re-placed on the character's position at each cycle start, heading never; before 2026-12-17). "
-        "On the iteration-1 reference policy and model (3 x 20 s per task, benchmarks/commander_reference.py), left / right: "
-        "plan-ref 0.17 / 0.10 m, h at the +-1.5 clamp 5% / 2% of the time with 'walker'; 0.51 / 0.47 m and 35% / 33% "
-        "with 'env', whose h sits at the clamp for seconds and then jumps back past 0.")
+    reference: Literal["walker", "synced", "env"] = Field(
+        "walker", description="Where the followed reference path starts at each replanning. 'walker': the task clip's path "
+        "from the present clip time, placed on the character's present planar pose (position and heading), so the plan asks "
+        "for the clip's curvature from where the character is. 'synced': on the character's position with the heading the "
+        "env gives the clip (DeepMimic's cycle-start sync, position only, done at the replanning). 'env': the env's own "
+        "placement, re-placed on the character only at cycle starts (before 2026-12-17). On the iteration-1 reference "
+        "policy and model (2 x 20 s per task, benchmarks/commander_reference.py), left / straight / right: plan-ref "
+        "0.17 / 0.46 / 0.10 m, h at the +-1.5 clamp 5 / 2 / 2% of the time with 'walker' (but the heading drifts from the "
+        "clip's where the model's and the policy's turn rates differ: +52 / -9 / -38 deg/s against +45 / -2 / -43); "
+        "0.27 / 0.58 / 0.54 m, 32 / 18 / 30% with 'synced'; 0.54 / 1.06 / 0.52 m, 35 / 38 / 40% and 2 of 2 straight "
+        "episodes failing with 'env', whose h sits at the clamp for seconds and then jumps back past 0.")

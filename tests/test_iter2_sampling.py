@@ -100,7 +100,11 @@ def test_the_walker_placed_reference_starts_on_the_character_pose():
             self.rewards.append(reward)
             return self.plan_fn(x, p, reward, *a)
 
-    for mode, expect in (("walker", on), ("env", env_path)):
+    # 'synced': on the character's position, with the heading the env gives the clip now
+    env_yaw = env.reference.planar_pose(env.clip_time, env._placement)[2]
+    synced = cache(env, 2.0, 0.1, on_pose=np.array([pose[0], pose[1], env_yaw]))
+    np.testing.assert_allclose(synced, env_path - env_path[0] + pose[:2], atol=1e-6)
+    for mode, expect in (("walker", on), ("env", env_path), ("synced", synced)):
         spec = planner_spec_with(mode)
         cmd = TaskPathCommander(spec, 1, env.dt)
         spy = Spy(cmd.planner.plan)

@@ -201,3 +201,6 @@ def test_lead_in_walks_whole_model_steps_under_the_task_command():
     assert env.k == 30 and set(env.hs) == {-1.0}  # 10 model steps of 3 control steps, policy fed h = env.h
     assert x[:, 0].tolist() == [0, 3, 6, 9, 12, 15, 18, 21, 24, 27] and np.all(u == -1.0) and info["features"][0] == 30
     assert lead_in(Env(), lambda o, h: h, np.zeros(1), {"features": np.zeros(1)}, 0.0, 0.1)[2] is None
+    # an action-searching model's history holds the actions (36-D), not h
+    x, u = lead_in(Env(), lambda o, h: np.full(36, 0.5), np.zeros(1), {"features": np.zeros(1)}, 1.0, 0.1, record_actions=True)[2]
+    assert u.shape == (10, 36) and np.all(u == 0.5)

@@ -431,7 +431,7 @@ def humanoid_following(
         obs, info = reset_at(env, (0.0, 0.0, 0.0), seed, task=task_index(task), phase=phase)
         model = models[name]
         act = policy[name] if isinstance(policy, dict) else policy
-        obs, info, history = lead_in(env, act, obs, info, cfg.lead_in_s, model.dt)
+        obs, info, history = lead_in(env, act, obs, info, cfg.lead_in_s, model.dt, record_actions=model.control == "a")
         if history is not None:
             env.place_reference(info["planar_pose"])
         ref = reference_path(env, ref_len, ref_dt)
@@ -443,20 +443,25 @@ def humanoid_following(
 
 
 def lead_in(env, act: Callable[[np.ndarray, np.ndarray], np.ndarray], obs: np.ndarray, info: dict, seconds: float,
-            model_dt: float) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
+            model_dt: float, record_actions: bool = False) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
     """Walk a reset humanoid env for `seconds` (rounded to whole model steps) under pi(a|s,h) =
     `act` at its present command env.h. Returns the last (obs, info) and the history the
-    controller takes: the model-step frames before the present one and the command applied from
-    each to the next (None for 0 s). A fall during it shows in the episode's first step."""
+    controller takes: the model-step frames before the present one and the control applied from
+    each to the next (h, or with `record_actions` the action of that model step's last control
+    step, for action-searching models); None for 0 s. A fall during it shows in the episode's
+    first step."""
     spm = max(1, int(round(model_dt / env.dt)))
     n_model = int(round(seconds / model_dt))
     if n_model <= 0:
         return obs, info, None
     h = np.asarray(env.h, dtype=np.float32).reshape(-1)
     frames = [np.asarray(info["features"], dtype=np.float32).copy()]
+    controls = []
     for i in range(n_model * spm):
-        obs, _, _, _, info = env.step(act(obs, h))
+        a = act(obs, h)
+        obs, _, _, _, info = env.step(a)
         if (i + 1) % spm == 0:
             frames.append(np.asarray(info["features"], dtype=np.float32).copy())
+            controls.append(np.asarray(a, dtype=np.float32).reshape(-1).copy() if record_actions else h.copy())
     x = np.stack(frames[:-1])  # the last frame is the episode's first
-    return obs, info, (x, np.repeat(h[None], len(x), axis=0))
+    return obs, info, (x, np.stack(controls))

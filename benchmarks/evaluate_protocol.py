@@ -64,9 +64,8 @@ def main(argv: list[str] | None = None) -> dict:
             row = {"pair": label, "lead_in_s": lead, "falls": sum(e.fell for e in eps), "episodes": len(eps),
                    **{k: ms(k, ok) for k in ("ref_true", "plan_true", "ref_cross", "speed")}, "plan_ref": ms("plan_ref", eps)}
             out["rows"].append(row)
-            f = lambda k: f"{row[k][0]:.3f} ± {row[k][1]:.3f}"  # noqa: E731
-            print(f"| {label} | {lead:g} | {row['falls']}/{row['episodes']} | {f('ref_true')} | {f('plan_ref')} | "
-                  f"{f('plan_true')} | {f('ref_cross')} | {f('speed')} |", flush=True)
+            cells = " | ".join(f"{row[k][0]:.3f} ± {row[k][1]:.3f}" for k in ("ref_true", "plan_ref", "plan_true", "ref_cross", "speed"))
+            print(f"| {label} | {lead:g} | {row['falls']}/{row['episodes']} | {cells} |", flush=True)
     env.close()
     if a.out:
         with open(a.out, "w") as fh:

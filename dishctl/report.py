@@ -28,7 +28,7 @@ from typing import Any, Iterable
 
 from dishctl import __version__
 from dishctl.errors import ArtifactError, ConfigError
-from dishctl.planning.evaluate import PAPER_COMP1, PAPER_COMP2
+from dishctl.planning.evaluate import METRICS, PAPER_COMP1, PAPER_COMP2, TRUE_PATH_METRICS
 from dishctl.registry import DISH, MODELS
 from dishctl.registry import TASKS as TASK_NAMES
 from dishctl.store import Artifact, ArtifactStore, git_commit, make_command
@@ -37,7 +37,6 @@ TASKS = tuple(TASK_NAMES.names())
 # The clips' own yaw rates (deg/s, left turn positive), measured from the reference motion.
 CLIP_YAW_DPS = {"left": 45.0, "straight": 0.0, "right": -43.0}
 MODEL_NAMES = {e.name: e.facts["display"] for e in MODELS}
-METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
 REPORT_DIR = "report"
 
 
@@ -381,7 +380,7 @@ def _mean_std(xs: list[float], nd: int = 3, signed: bool = False) -> str:
 
 
 def _cell(r: dict, m: str) -> str:
-    if r.get("fell") and m in ("ref_true", "plan_true", "ref_cross", "speed"):
+    if r.get("fell") and m in TRUE_PATH_METRICS:
         return "F"
     v, s = r.get(m), r.get(f"{m}_std")
     if v is None:

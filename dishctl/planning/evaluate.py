@@ -435,8 +435,7 @@ def humanoid_following(
         if history is not None:
             env.place_reference(info["planar_pose"])
         ref = reference_path(env, ref_len, ref_dt)
-        control = model.control
-        plant = HumanoidPlant(env, act if control == "h" else None, obs, info, control=control)
+        plant = HumanoidPlant(env, act if model.control == "h" else None, obs, info, control=model.control)
         return plant, ref, ref_dt, history
 
     return evaluate_following(models, make_plant, cfg, progress)

@@ -111,17 +111,28 @@ def test_the_walker_placed_reference_starts_on_the_character_pose():
         cmd.planner = spy  # type: ignore[assignment]
         cmd.start(0, env, info)
         np.testing.assert_allclose(spy.rewards[0].ref[:21], expect, atol=1e-6)
+    # 'mixed': each episode draws env or walker (share mixed_env_share), and follows what it drew
+    spec = planner_spec_with("mixed", mixed_env_share=0.3)
+    cmd = TaskPathCommander(spec, 1, env.dt, seed=4)
+    spy = Spy(cmd.planner.plan)
+    cmd.planner = spy  # type: ignore[assignment]
+    modes = []
+    for _ in range(40):
+        cmd.start(0, env, info)
+        modes.append(cmd.state[0].mode)
+        np.testing.assert_allclose(spy.rewards[-1].ref[:21], on if modes[-1] == "walker" else env_path, atol=1e-6)
+    assert set(modes) == {"env", "walker"} and 4 <= modes.count("env") <= 20
     env.close()
 
 
-def planner_spec_with(reference: str) -> CommandPlannerSpec:
+def planner_spec_with(reference: str, **kw) -> CommandPlannerSpec:
     import tempfile
     from pathlib import Path
 
     meta = ModelMeta("vel90", n_features("vel90"), root_motion_index("vel90").tolist(), root_motion_sign("vel90").tolist())
     path = Path(tempfile.mkdtemp()) / "model.pt"
     DishModel(APIAEConfig(), meta, seed=0).save(path)
-    cfg = CommandPlannerConfig(reference=reference, planner=PlannerConfig(n_particles=8, n_infer=4, horizon=20, u_bound=U_BOUND, n_paths_kept=0))
+    cfg = CommandPlannerConfig(reference=reference, **kw, planner=PlannerConfig(n_particles=8, n_infer=4, horizon=20, u_bound=U_BOUND, n_paths_kept=0))
     return CommandPlannerSpec.from_file(path, cfg)
 
 

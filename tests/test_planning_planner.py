@@ -126,3 +126,20 @@ def test_action_searching_model_gets_a_36d_plan():
     assert plan.u.shape == (20, 36)
     # positive yaw rate turns left, toward the goal
     assert plan.u[:5, 18:].mean() > 0
+
+
+def test_mode_selection_keeps_the_best_particles_side_of_an_obstacle():
+    # a post straight ahead between the start and the goal: particles pass it on both sides;
+    # 'mode' averages only the best history's neighbours, so its mean path clears the post
+    geo = ObstacleSet(torch.tensor([[2.0, 0.0, 0.5]]), torch.zeros(0, 5), torch.zeros(0, 5), ["c"])
+    r = CollisionPenalty(geo, 0.3) + GoalDistanceReward([4.0, 0.0])
+    kw = dict(n_particles=512, horizon=40, temperature=10.0, resample=False)
+    clear = []
+    for seed in range(3):
+        mode = planner(seed=seed, select="mode", mode_radius=0.3, **kw).plan(X0, np.zeros(3), r)
+        clear.append(float(geo.distance(torch.as_tensor(mode.path[:, :2])).min()))
+        # a radius that takes every particle is the weighted mean of Alg. 1, draw for draw
+        wide = planner(seed=seed, select="mode", mode_radius=1e6, **kw).plan(X0, np.zeros(3), r)
+        mean = planner(seed=seed, **kw).plan(X0, np.zeros(3), r)
+        np.testing.assert_allclose(wide.u, mean.u, atol=1e-6)
+    assert min(clear) > 0.3 - 0.05

@@ -65,6 +65,17 @@ def test_collision_penalty_inflates_obstacles_by_body_radius_and_bounds():
     assert torch.equal(pen(1, p, torch.zeros(4)), torch.tensor([-1e5, 0.0, -1e5, 0.0]))
 
 
+def test_graded_collision_penalty_grows_with_depth_and_is_flat_outside():
+    geo = one("c", [0.0, 0.0, 1.0])
+    flat = CollisionPenalty(geo, body_radius=0.4, penalty=1e5, bounds=Bounds2D(-5, 5, -5, 5))
+    graded = CollisionPenalty(geo, body_radius=0.4, penalty=1e5, bounds=Bounds2D(-5, 5, -5, 5), depth_weight=1.0)
+    # 0.3 and 0.1 m from the obstacle (0.1 / 0.3 m deep), clear, and 0.2 m past the edge's margin
+    p = torch.tensor([[1.3, 0.0], [1.1, 0.0], [2.0, 0.0], [0.0, 4.8]])
+    assert torch.equal(flat(1, p, torch.zeros(4)), torch.tensor([-1e5, -1e5, 0.0, -1e5]))
+    g = graded(1, p, torch.zeros(4))
+    assert torch.allclose(g, torch.tensor([-1e5 * 1.25, -1e5 * 1.75, 0.0, -1e5 * 1.5]), rtol=1e-5)
+
+
 def test_navigation_reward_is_the_sum_of_its_parts():
     spec = load_map("bugtrap")
     nav = navigation_reward(spec)
@@ -77,5 +88,9 @@ def test_navigation_reward_is_the_sum_of_its_parts():
     assert r[1] == pytest.approx(-9.0)
     assert r[2] == pytest.approx(-((goal[0] - 0.8) ** 2) - 1e5, rel=1e-6)
     assert r[3] == pytest.approx(-(goal[0] ** 2))
+    # a clearance margin widens the crash zone beyond the body radius: (0.3, 0) is 0.65 m from the closed end
+    q = torch.tensor([[0.3, 0.0]])
+    assert navigation_reward(spec, clearance_margin=0.15)(1, q, torch.zeros(1)) == pytest.approx(-((goal[0] - 0.3) ** 2))
+    assert navigation_reward(spec, clearance_margin=0.25)(1, q, torch.zeros(1)) == pytest.approx(-((goal[0] - 0.3) ** 2) - 1e5)
     both = GoalDistanceReward(goal) + GoalReachedBonus(goal, spec.goal.radius)
     assert torch.allclose(both(1, p, torch.zeros(4)), GoalDistanceReward(goal)(1, p, None) + GoalReachedBonus(goal, 0.5)(1, p, None))

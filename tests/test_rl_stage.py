@@ -28,6 +28,8 @@ def test_imitate_stage_writes_resumable_artifact_and_extends(tmp_path):
     res2 = imitate.run(cfg2, store)
     rows = read_log(res2.artifact.path / "train_log.csv")
     assert res2.artifact.metrics["samples"] == 4096 and [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    # the commands the policy saw: h = w^T t at iteration 1, so |h| <= 1 and its mean is that of the tasks drawn
+    assert all(float(r["h_over1_frac"]) == 0.0 and 0.0 < float(r["h_abs_mean"]) <= 1.0 for r in rows)
     # warm start from the artifact
     cfg3 = cfg.model_copy(update={"run": "u"})
     res3 = imitate.run(cfg3, store, init="t/iter-1/imitate")

@@ -81,6 +81,7 @@ class _EnvState:
     feat_h: list = field(default_factory=list)  # feat_h[j]: command applied from feats[j] to feats[j+1]
     plan: Plan | None = None
     k_plan: int = 0  # control step of the last plan
+    mode: str = "walker"  # where this episode's reference path starts (config.reference; drawn under 'mixed')
 
 
 class TaskPathCommander:
@@ -127,7 +128,7 @@ class TaskPathCommander:
     # ---------------------------------------------------------------- per-env events
     def start(self, e: int, env, info: dict) -> np.ndarray:
         """A new episode of env e: forget its history, plan from the first frame."""
-        st = self.state[e] = _EnvState()
+        st = self.state[e] = _EnvState(mode=self._draw_mode())
         st.feats.append(np.asarray(info["features"], dtype=np.float32))
         return self._replan(e, env, info, warm=False)
 
@@ -148,6 +149,14 @@ class TaskPathCommander:
         if st.k - st.k_plan >= self.steps_per_plan:
             return self._replan(e, env, info, warm=True, h_now=h_applied)
         return None
+
+    def _draw_mode(self) -> str:
+        """The episode's reference placement: config.reference, or under 'mixed' a draw of 'env'
+        (probability mixed_env_share) or 'walker' from the planner's generator."""
+        if self.cfg.reference != "mixed":
+            return self.cfg.reference
+        u = float(torch.rand((), generator=self.generator))
+        return "env" if u < self.cfg.mixed_env_share else "walker"
 
     @staticmethod
     def _env_heading(env) -> float:
@@ -172,7 +181,7 @@ class TaskPathCommander:
                                 dtype=np.float32).reshape(T, n_u)
         pose = np.asarray(info["planar_pose"], dtype=np.float64)
         # (K+2, 2) from now: on the character's pose, or as the env placed it (config.reference)
-        mode = self.cfg.reference
+        mode = st.mode
         on_pose = None
         if mode == "walker":
             on_pose = pose

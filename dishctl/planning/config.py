@@ -34,6 +34,12 @@ class PlannerConfig(StrictModel):
     model_noise: bool = Field(False, description="Also feed the model's own standard-normal process noise dw to step (the exploration noise already enters through h).")
     warm_start: bool = Field(True, description="Centre the next plan's exploration on the previous plan shifted by the elapsed time (otherwise on zero).")
     u_bound: float | None = Field(None, gt=0, description="Clamp a searched command h to [-u_bound, u_bound] (None = no clamp); action-searching models are not clamped.")
+    select: Literal["mean", "mode"] = Field(
+        "mean", description="How the plan u* is read from the final particles. 'mean': their weighted mean (Alg. 1). 'mode': the "
+        "weighted mean over the particles whose planned root path stays within mode_radius (RMS over the horizon) of the "
+        "highest-return particle's, so particles that pass an obstacle on opposite sides are not averaged into a path "
+        "through it.")
+    mode_radius: float = Field(0.5, gt=0, description="Under select 'mode': RMS distance [m] of a particle's planned root path from the best particle's within which it joins the mean.")
     n_paths_kept: int = Field(16, ge=0, description="How many sampled particle paths to keep per plan for plots.")
     device: str = Field("cpu", description="Torch device of the planning computation.")
 
@@ -98,6 +104,8 @@ class NavigateConfig(StrictModel):
     crash_penalty: float = Field(1e5, ge=0, le=1e30, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
     reach_bonus: float = Field(1e4, ge=0, le=1e30, description="Reward bonus for a planned position inside the goal radius (paper: 1e4).")
     bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
+    crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / body_radius) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
+    clearance_margin: float = Field(0.0, ge=0.0, description="Extra distance [m] beyond the map's body_radius at which a planned root position counts as a crash (room for the internal model's prediction error); the contact metrics still use the physical obstacles.")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(temperature=10.0, u_bound=1.5),
         description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 10: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "
@@ -129,7 +137,7 @@ class CommandPlannerConfig(StrictModel):
     )
     replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
     history_steps: int = Field(10, gt=0, description="Model steps of past features handed to the model's inference of the current state (K = 10).")
-    reference: Literal["walker", "synced", "env"] = Field(
+    reference: Literal["walker", "synced", "env", "mixed"] = Field(
         "walker", description="Where the followed reference path starts at each replanning. 'walker': the task clip's path "
         "from the present clip time, placed on the character's present planar pose (position and heading), so the plan asks "
         "for the clip's curvature from where the character is. 'synced': on the character's position with the heading the "
@@ -139,4 +147,6 @@ class CommandPlannerConfig(StrictModel):
         "0.17 / 0.46 / 0.10 m, h at the +-1.5 clamp 5 / 2 / 2% of the time with 'walker' (but the heading drifts from the "
         "clip's where the model's and the policy's turn rates differ: +52 / -9 / -38 deg/s against +45 / -2 / -43); "
         "0.27 / 0.58 / 0.54 m, 32 / 18 / 30% with 'synced'; 0.54 / 1.06 / 0.52 m, 35 / 38 / 40% and 2 of 2 straight "
-        "episodes failing with 'env', whose h sits at the clamp for seconds and then jumps back past 0.")
+        "episodes failing with 'env', whose h sits at the clamp for seconds and then jumps back past 0. 'mixed': each episode draws 'env' with probability `mixed_env_share`, else 'walker' (the walker's left "
+        "turn and heading-free following, with the env's clamped, abruptly switching commands in part of the data).")
+    mixed_env_share: float = Field(0.5, ge=0.0, le=1.0, description="Under reference 'mixed': the share of episodes (drawn at each episode's start from the planner's generator) that follow the env's placement; the rest follow 'walker'.")

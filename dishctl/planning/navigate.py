@@ -53,7 +53,8 @@ def run_navigation_episode(
     ccfg = cfg.controller
     if model.control == "a" and not ccfg.apply_sequence:
         ccfg = ccfg.model_copy(update={"apply_sequence": True})
-    reward = navigation_reward(spec, cfg.crash_penalty, cfg.reach_bonus, cfg.bounds_are_walls)
+    reward = navigation_reward(spec, cfg.crash_penalty, cfg.reach_bonus, cfg.bounds_are_walls, cfg.clearance_margin,
+                                cfg.crash_depth_weight)
     ctl = HierarchicalController(model, planner_config(cfg), ccfg, generator)
     return ctl.run(plant, reward, spec.time_limit, goal=spec.goal_xy, goal_radius=spec.goal.radius, on_step=on_step)
 

@@ -108,10 +108,15 @@ class GoalDistanceReward(TaskReward):
 
 class CollisionPenalty(TaskReward):
     """r_k = -penalty * is_crashed(p_k): inside an obstacle inflated by `body_radius`, or (with
-    `bounds`) closer than `body_radius` to the arena edge."""
+    `bounds`) closer than `body_radius` to the arena edge. With `depth_weight` > 0 a crashed
+    position pays penalty * (1 + depth_weight * depth / body_radius) instead, depth being how far it
+    lies inside the inflated obstacle (or past the edge's margin): when every particle starts
+    inside, the ones that leave soonest and go least deep still differ."""
 
-    def __init__(self, obstacles: ObstacleSet, body_radius: float, penalty: float = 1e5, bounds: Bounds2D | None = None):
+    def __init__(self, obstacles: ObstacleSet, body_radius: float, penalty: float = 1e5, bounds: Bounds2D | None = None,
+                 depth_weight: float = 0.0):
         self.obstacles, self.body_radius, self.penalty, self.bounds = obstacles, float(body_radius), float(penalty), bounds
+        self.depth_weight = float(depth_weight)
         if bounds is not None:
             self._lo = torch.tensor([bounds.x_min, bounds.y_min]) + self.body_radius
             self._hi = torch.tensor([bounds.x_max, bounds.y_max]) - self.body_radius
@@ -130,8 +135,25 @@ class CollisionPenalty(TaskReward):
             hit = hit | ((p < self._lo) | (p > self._hi)).any(dim=1)
         return hit
 
+    def depth(self, p: torch.Tensor) -> torch.Tensor:
+        """(N, 2) -> (N,) how far inside the crash zone [m] (0 outside it)."""
+        d = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
+        if self.obstacles.n:
+            if self.obstacles.circles.device != p.device:
+                self.obstacles = self.obstacles.to(p.device)
+            d = (self.body_radius - self.obstacles.distance(p)).clamp(min=0.0)
+        if self.bounds is not None:
+            if self._lo.device != p.device:
+                self._lo, self._hi = self._lo.to(p.device), self._hi.to(p.device)
+            out = torch.maximum(self._lo - p, p - self._hi).amax(dim=1).clamp(min=0.0)
+            d = torch.maximum(d, out)
+        return d
+
     def __call__(self, k, p, yaw):
-        return -self.penalty * self.crashed(p).to(p.dtype)
+        hit = self.crashed(p).to(p.dtype)
+        if self.depth_weight > 0.0:
+            return -self.penalty * hit * (1.0 + self.depth_weight / self.body_radius * self.depth(p))
+        return -self.penalty * hit
 
 
 class GoalReachedBonus(TaskReward):
@@ -148,12 +170,16 @@ class GoalReachedBonus(TaskReward):
         return self.bonus * (d2 < self.radius**2).to(p.dtype)
 
 
-def navigation_reward(spec, crash_penalty: float = 1e5, reach_bonus: float = 1e4, bounds_are_walls: bool = True) -> TaskReward:
+def navigation_reward(spec, crash_penalty: float = 1e5, reach_bonus: float = 1e4, bounds_are_walls: bool = True,
+                      clearance_margin: float = 0.0, crash_depth_weight: float = 0.0) -> TaskReward:
     """r_k = -|p_goal - p_k|^2 - 1e5 is_crashed + 1e4 is_reached (App. Eq. navigation) for a
-    `dishctl.planning.maps.MapSpec`."""
+    `dishctl.planning.maps.MapSpec`; a planned position crashes within body_radius +
+    clearance_margin of an obstacle (the margin: room for the model's prediction error)."""
     goal = spec.goal_xy
+    r = float(spec.body_radius) + float(clearance_margin)
     return (
         GoalDistanceReward(goal)
-        + CollisionPenalty(spec.obstacle_set(), spec.body_radius, crash_penalty, spec.bounds2d() if bounds_are_walls else None)
+        + CollisionPenalty(spec.obstacle_set(), r, crash_penalty, spec.bounds2d() if bounds_are_walls else None,
+                           crash_depth_weight)
         + GoalReachedBonus(goal, spec.goal.radius, reach_bonus)
     )

@@ -46,7 +46,7 @@ def log_columns(n_tasks: int) -> list[str]:
                      f"samples_t{t}", f"eval_yaw_dps_t{t}", f"eval_speed_t{t}", f"eval_seconds_t{t}"]
     return ["iteration", "samples", *TIMING_COLUMNS, *per_task, "reward_per_step", "episodes",
             "actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std", "value_mean",
-            "target_mean", "exp_noise", "exp_rate", "exp_frac", "actor_trained", "actor_lr"]
+            "target_mean", "exp_noise", "exp_rate", "exp_frac", "actor_trained", "actor_lr", "h_abs_mean", "h_over1_frac"]
 
 
 @dataclass
@@ -305,7 +305,14 @@ def _iteration(learner: PPOLearner, sampler: Any, steps: int, config: ImitateCon
             **{k: stats[k] for k in ("actor_loss", "critic_loss", "approx_kl", "clip_frac", "bound_loss", "adv_std",
                                      "value_mean", "target_mean")},
             "exp_noise": noise, "exp_rate": rate, "exp_frac": float(batch.exp.mean()),
-            "actor_trained": stats["actor_trained"], "actor_lr": stats["actor_lr"]}
+            "actor_trained": stats["actor_trained"], "actor_lr": stats["actor_lr"], **_command_stats(segs)}
+
+
+def _command_stats(segs: list) -> dict[str, float]:
+    """What the policy was commanded over the iteration's samples: mean |h| and the share with
+    |h| > 1 (beyond the iteration-1 tasks' range; at iteration >= 2 the planner's h)."""
+    h = np.abs(np.concatenate([np.asarray(s.h, dtype=np.float64).reshape(-1) for s in segs]))
+    return {"h_abs_mean": float(h.mean()), "h_over1_frac": float(np.mean(h > 1.0 + 1e-6))}
 
 
 def train(config: ImitateConfig, out_dir: str | Path, init: str | Path | None = None, resume: bool = False,

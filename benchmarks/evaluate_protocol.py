@@ -3,12 +3,14 @@
 default), side by side on the same episode seeds.
 
     nice -n 19 .venv/bin/python benchmarks/evaluate_protocol.py \
-        --pair LABEL POLICY.pt MODEL.pt [--pair ...] [--lead-in 0,1] [--episodes 10] [--out r.json]
+        --pair LABEL POLICY.pt MODEL.pt [--pair ...] [--lead-in 0,1] [--episodes 10] [--out r.json] \
+        [--set planner.temperature=10 ...]
 
 Per pair and lead-in: falls and the mean ± std over episodes of ref-true, plan-ref, plan-true,
 the cross-track part of ref-true and the pace (speed / clip's), over all three tasks (Table Comp1's
 cells; over the episodes that did not fall where some fell). Everything else is `configs/humanoid.yaml`'s
-`evaluate` section (1024 particles, 1 Hz, 10 s).
+`evaluate` section (1024 particles, 1 Hz, 10 s), with `--set` overriding its fields for every row
+(e.g. another planner temperature: run once per setting, on the same seeds).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--lead-in", default="0,1")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an evaluate field (YAML value)")
     a = ap.parse_args(argv)
 
     import torch
@@ -43,14 +46,17 @@ def main(argv: list[str] | None = None) -> dict:
 
     cfg = load_config(RunConfig, "configs/humanoid.yaml")
     leads = [float(v) for v in a.lead_in.split(",")]
+    import yaml
+
+    sets = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}
     env = make_env(cfg, cfg.evaluate.episode_s + max(leads))
     models = {label: load_model(m).eval() for label, _, m in a.pair}
     policies = {label: load_policy(p) for label, p, _ in a.pair}
-    out: dict = {"pairs": a.pair, "episodes": a.episodes, "rows": []}
+    out: dict = {"pairs": a.pair, "episodes": a.episodes, "set": sets, "rows": []}
     print("| pair | lead-in [s] | falls | ref-true | plan-ref | plan-true | cross-track | speed / clip's |")
     print("|---|---|---|---|---|---|---|---|")
     for lead in leads:
-        ec = override(cfg.evaluate, {"lead_in_s": lead, "episodes": a.episodes, "plots": False})
+        ec = override(cfg.evaluate, {**sets, "lead_in_s": lead, "episodes": a.episodes, "plots": False})
         rep = humanoid_following(models, env, policies, ec)
         for label in models:
             eps = [e for e in rep.episodes if e.model == label]

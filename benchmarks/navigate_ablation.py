@@ -55,7 +55,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 
 
 def run(variant: str, map_name: str, iteration: int, episodes: int, seed: int, config: str,
-        policy: str | None = None, model_path: str | None = None, label: str = "shipped") -> dict:
+        policy: str | None = None, model_path: str | None = None, label: str = "shipped",
+        sets: dict | None = None) -> dict:
     import torch
 
     from dishctl.config import load_run_config
@@ -66,7 +67,7 @@ def run(variant: str, map_name: str, iteration: int, episodes: int, seed: int, c
     from stages._inputs import load_internal_model, make_env, policy_act
 
     cfg = load_run_config(config)
-    nc = override(cfg.navigate, {"map": map_name, "episodes": episodes, "seed": seed, **VARIANTS[variant][1]})
+    nc = override(cfg.navigate, {"map": map_name, "episodes": episodes, "seed": seed, **VARIANTS[variant][1], **(sets or {})})
     torch.set_num_threads(nc.num_threads)
     store = ArtifactStore(REPO / "artifacts")
     spec = load_map(map_name)
@@ -84,7 +85,9 @@ def run(variant: str, map_name: str, iteration: int, episodes: int, seed: int, c
     finally:
         env.close()
     s = summarise(rows)
-    return {"variant": variant, "what": VARIANTS[variant][0], "map": map_name, "iteration": iteration, "label": label,
+    what = VARIANTS[variant][0] + "".join(f"; {k} = {v}" for k, v in (sets or {}).items())
+    name = variant + "".join(f"+{k.split('.')[-1]}={v}" for k, v in (sets or {}).items())
+    return {"variant": name, "what": what, "map": map_name, "iteration": iteration, "label": label,
             "policy": policy or f"reference/iter-{iteration}/imitate", "model": model_path or f"reference/iter-{iteration}/fit-latent-{nc.model}",
             "episodes": episodes, "seed": seed, "summary": s.get("summary", s), "rows": rows,
             "wall_s": time.perf_counter() - t0}
@@ -114,12 +117,17 @@ def main() -> None:
     ap.add_argument("--policy", default=None, help="policy checkpoint file (default: the shipped iteration's imitate)")
     ap.add_argument("--model", default=None, help="DISH model file (default: the shipped iteration's fit-latent-dish)")
     ap.add_argument("--label", default="shipped", help="name of the policy / model pair in the table")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="also override a navigate field on top of the variant (YAML value), e.g. planner.temperature=30")
     ap.add_argument("--table", nargs="*", default=None, help="print the table of these result files")
     a = ap.parse_args()
     if a.table is not None:
         print(table(a.table))
         return
-    r = run(a.variant, a.map, a.iter, a.episodes, a.seed, a.config, a.policy, a.model, a.label)
+    import yaml
+
+    sets = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    r = run(a.variant, a.map, a.iter, a.episodes, a.seed, a.config, a.policy, a.model, a.label, sets)
     print(table_from(r))
     if a.out:
         Path(a.out).write_text(json.dumps(r, indent=1, default=float))

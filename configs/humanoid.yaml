@@ -62,8 +62,13 @@ evaluate:
   planner: {n_particles: 1024, horizon: 50, u_bound: 1.5}
   controller: {replan_hz: 1.0}
 
+# navigation plans 3 s ahead, not the paper's 5 s: the DISH model's open-loop root error grows to
+# ~0.9 m at 5 s (issue 12), and on the clutter the walker crossed in 17 of 30 seeds at horizon 30
+# against 10 of 30 at 50 (bug trap 28/30 and 29/30; benchmarks/navigate_ablation.py, iteration-2
+# policy and model; artifacts/reference/README.md "Navigation planner settings"). The planner's
+# temperature is NavigateConfig's (100).
 navigate:
-  planner: {n_particles: 1024, horizon: 50, u_bound: 1.5}
+  planner: {n_particles: 1024, horizon: 30, u_bound: 1.5}
   controller: {replan_hz: 4.0}
 
 # h inside iteration-2 sampling: 128 particles, one inference pass (plan quality unchanged,

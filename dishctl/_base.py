@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator, model_validator
 
 
 def _first_nonfinite(value: Any) -> float | None:
@@ -32,8 +32,48 @@ def _first_nonfinite(value: Any) -> float | None:
     return None
 
 
+def _field_default_model(field: Any) -> BaseModel | None:
+    """The config-model instance a field defaults to (its default or default_factory), else None."""
+    default = getattr(field, "default", None)
+    if isinstance(default, BaseModel):
+        return default
+    factory = getattr(field, "default_factory", None)
+    if factory is None:
+        return None
+    try:
+        made = factory()
+    except TypeError:  # a factory that takes the validated data
+        return None
+    return made if isinstance(made, BaseModel) else None
+
+
 class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _merge_nested_defaults(cls, data: Any) -> Any:
+        """A nested section given as a mapping is laid over the field's own default, not over the
+        nested model's class defaults: `navigate: {planner: {n_particles: 512}}` keeps the
+        temperature and command bound that NavigateConfig gives its planner. Only the values the
+        field's default sets explicitly are carried (the rest are the class defaults anyway)."""
+        if not isinstance(data, dict):
+            return data
+        merged = None
+        for name, field in cls.model_fields.items():
+            value = data.get(name)
+            if not isinstance(value, dict):
+                continue
+            base = _field_default_model(field)
+            if base is None:
+                continue
+            carried = base.model_dump(exclude_unset=True)
+            if not carried:
+                continue
+            if merged is None:
+                merged = dict(data)
+            merged[name] = _deep_merge(carried, value)
+        return data if merged is None else merged
 
     @field_validator("*", mode="after")
     @classmethod
@@ -46,3 +86,11 @@ class StrictModel(BaseModel):
         if not math.isnan(bad) and isinstance(default, float) and math.isinf(default):
             return value  # inf is this field's own "no limit"
         raise ValueError(f"{bad} is not allowed here: the value must be a finite number")
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    """`over` laid on `base`, recursing where both hold a mapping."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out

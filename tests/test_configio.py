@@ -67,3 +67,20 @@ def test_apply_overrides_nested_copy():
     base = {"a": {"b": 1}}
     new = apply_overrides(base, ["a.c=[1, 2]"])
     assert new == {"a": {"b": 1, "c": [1, 2]}} and base == {"a": {"b": 1}}
+
+
+def test_a_nested_section_keeps_the_fields_own_defaults(tmp_path):
+    # NavigateConfig gives its planner a temperature and a command bound of its own; a YAML that
+    # sets only the particle count must keep them (not fall back to PlannerConfig's class defaults)
+    from dishctl.config import RunConfig
+    from dishctl.planning.config import NavigateConfig, PlannerConfig
+
+    own = NavigateConfig().planner
+    assert own.temperature != PlannerConfig().temperature and own.u_bound != PlannerConfig().u_bound
+    p = tmp_path / "c.yaml"
+    p.write_text("navigate:\n  planner: {n_particles: 64}\n")
+    nav = load_config(RunConfig, p).navigate
+    assert nav.planner.n_particles == 64
+    assert nav.planner.temperature == own.temperature and nav.planner.u_bound == own.u_bound
+    p.write_text("navigate:\n  planner: {n_particles: 64, temperature: 3.0}\n")
+    assert load_config(RunConfig, p).navigate.planner.temperature == 3.0  # what the file says wins

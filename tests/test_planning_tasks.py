@@ -33,7 +33,7 @@ def navigate_unicycle(map_name, planner_cfg, seed):
 
 
 def nav_planner(n):
-    # NavigateConfig's planner defaults (temperature 10), with the unicycle's command bound
+    # NavigateConfig's planner defaults (temperature 100), with the unicycle's command bound
     return NavigateConfig().planner.model_copy(update={"n_particles": n, "u_bound": 1.0})
 
 

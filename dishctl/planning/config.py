@@ -107,10 +107,13 @@ class NavigateConfig(StrictModel):
     crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / body_radius) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
     clearance_margin: float = Field(0.0, ge=0.0, description="Extra distance [m] beyond the map's body_radius at which a planned root position counts as a crash (room for the internal model's prediction error); the contact metrics still use the physical obstacles.")
     planner: PlannerConfig = Field(
-        default_factory=lambda: PlannerConfig(temperature=10.0, u_bound=1.5),
-        description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 10: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "
+        default_factory=lambda: PlannerConfig(temperature=100.0, u_bound=1.5),
+        description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 100: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "
         "(tens of m^2) collapses the weights within a few steps and resampling turns greedy "
-        "(measured on the bug trap with the analytic unicycle: 1/3 escapes at lambda = 1, 10/10 at lambda = 10).",
+        "(the analytic unicycle on the bug trap: 1/3 escapes at lambda = 1, 10/10 at 10, 30 and 100). On the humanoid the collapsed weights "
+        "make each plan's first command one particle's exploration noise: h swings between the +-1.5 bounds from one 4 Hz plan to the next, "
+        "the walker strays into the inflated obstacles and falls (iteration-2 policy and model, benchmarks/navigate_ablation.py, 10 seeds: "
+        "bug trap 0-3/10 at lambda = 1, 9/10 at 30, 10/10 at 100, 19/20 more seeds at 100; clutter 0/10, 5/10, 4/10, 6/20).",
     )
     controller: ControllerConfig = Field(
         default_factory=lambda: ControllerConfig(replan_hz=4.0, stop_on_collision=False),

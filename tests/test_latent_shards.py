@@ -163,8 +163,8 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     # its command (artifacts/reference/README.md)
     base = ["run=reference", "fit_latent.apiae.noise_dt=10", "fit_latent.open_loop_every=1",
             "fit_latent.select_on=root_err_5s", "fit_latent.early_stop_on=objective", "fit_latent.early_stop_patience=8",
-            "fit_latent.early_stop_min_delta=0.002", "fit_latent.num_threads=2", "fit_latent.lr=5e-4",
-            "fit_latent.max_seconds=840"]
+            "fit_latent.early_stop_min_delta=0.002", "fit_latent.num_threads=2", "fit_latent.lr=1.25e-4",
+            "fit_latent.max_seconds=1500"]
 
     def hashed(extra):
         cfg = load_run_config(repo / "configs" / "humanoid.yaml", base + extra)

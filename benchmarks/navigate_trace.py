@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(nc.num_threads)
     env = make_env(cfg, spec.time_limit)
     try:
-        rows, results, _ = humanoid_navigation(load_model(a.model).eval(), env, load_policy(a.policy), spec, nc)
+        model = load_model(a.model).eval()
+        rows, results, _ = humanoid_navigation(model, env, load_policy(a.policy), spec, nc)
     finally:
         env.close()
     geo = spec.obstacle_set()
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
         return geo.distance(torch.as_tensor(np.asarray(xy, dtype=np.float32))).numpy()
 
     errs: dict[int, list[float]] = {5: [], 10: []}
-    steps_per_model = max(1, int(round(0.1 * cfg.env.control_hz)))
+    steps_per_model = max(1, int(round(float(model.dt) * cfg.env.control_hz)))
+    last = max(1, int(round(1.5 * cfg.env.control_hz)))  # control steps in 1.5 s
     for r, res in zip(rows, results):
         t, P, h = res.t, res.poses, res.commands[:, 0]
         first = float(t[1:][res.contacts][0]) if res.contacts.any() else None
@@ -80,12 +82,13 @@ def main(argv: list[str] | None = None) -> None:
                 c = clearance(pl.path[:, :2])
                 at = (f"; plan at contact: clearance min {c.min():.2f} m at step {int(c.argmin())}, "
                       f"crash steps {-pl.expected_return / 1e5:.1f}, ESS {pl.ess_min:.3f}")
-        tail = h[-45:]
+        tail = h[-last:]
         print(f"seed {r['seed']}: success {r['success']}, fell {r['fell']} at {r['fall_time']}, "
               f"first contact {first if first is None else round(first, 2)}, min clearance {clearance(P[:, :2]).min():.2f} m; "
               f"h over the last 1.5 s: mean {tail.mean():+.2f}, std {tail.std():.2f}, max |h| {np.abs(tail).max():.2f}{at}")
-    print(f"planned vs executed root after 0.5 s: {np.mean(errs[5]):.3f} m, after 1 s: {np.mean(errs[10]):.3f} m "
-          f"({len(errs[10])} plans)")
+    if errs[10]:
+        print(f"planned vs executed root after 0.5 s: {np.mean(errs[5]):.3f} m, after 1 s: {np.mean(errs[10]):.3f} m "
+              f"({len(errs[10])} plans)")
     for res in results[: a.plans]:
         first = float(res.t[1:][res.contacts][0]) if res.contacts.any() else float(res.t[-1])
         print(f"--- plans before the first contact at {first:.2f} s")

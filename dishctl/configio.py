@@ -136,6 +136,20 @@ def override(model: M, updates: dict[str, Any], source: str = "") -> M:
     return build_model(type(model), data, source or type(model).__name__)
 
 
+def drop_at_defaults(dump: dict[str, Any], obj: Any, fields: dict[str, Any]) -> dict[str, Any]:
+    """`dump` (obj's model_dump) without each field of `fields` (dotted path -> value) that obj holds
+    at that value: a setting added after artifacts were made is hashed only when set off the value
+    they behaved as, so adding it leaves their identity (config hash) as it was."""
+    for path, default in fields.items():
+        *parents, leaf = path.split(".")
+        node, o = dump, obj
+        for name in parents:
+            node, o = node[name], getattr(o, name)
+        if getattr(o, leaf) == default:
+            node.pop(leaf, None)
+    return dump
+
+
 def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 

@@ -15,7 +15,7 @@ import json
 from typing import Any
 
 from dishctl.config import RunConfig
-from dishctl.configio import override
+from dishctl.configio import drop_at_defaults, override
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
@@ -42,6 +42,10 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
         needs += [Need(f"{kind}@{it}", ArtifactKey(cfg.run, it, "fit-latent", kind), "fit-latent", optional=True)
                   for kind in cfg.evaluate.models]
     return needs
+
+
+#: planner settings added after the shipped evaluations: hashed only when set off these values
+EVALUATE_HASHED_WHEN_SET = {"planner.select": "mean", "planner.mode_radius": 0.5}
 
 
 def _prepare(ctx: Ctx) -> Prepared:
@@ -72,7 +76,8 @@ def _prepare(ctx: Ctx) -> Prepared:
         raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
                             f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
     ctx.state.update(evaluate=ec, models=models, policies=policies, skipped=skipped)
-    return Prepared({"evaluate": ec.model_dump(mode="json"), "env": cfg.env.model_dump(mode="json"),
+    return Prepared({"evaluate": drop_at_defaults(ec.model_dump(mode="json"), ec, EVALUATE_HASHED_WHEN_SET),
+                     "env": cfg.env.model_dump(mode="json"),
                      "policy": policy, "iterations": its}, inputs)
 
 

@@ -61,15 +61,10 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
 def _hashed_config(fc: Any) -> dict[str, Any]:
     """The fit's config as hashed: without the run-length guards and execution choices, and without
     each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as."""
-    out = fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"})
-    for path, default in _HASHED_WHEN_SET.items():
-        *parents, leaf = path.split(".")
-        node, obj = out, fc
-        for name in parents:
-            node, obj = node[name], getattr(obj, name)
-        if getattr(obj, leaf) == default:
-            node.pop(leaf)
-    return out
+    from dishctl.configio import drop_at_defaults
+
+    return drop_at_defaults(fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"}), fc,
+                            _HASHED_WHEN_SET)
 
 
 def _prepare(ctx: Ctx) -> Prepared:

@@ -15,7 +15,7 @@ import shutil
 from typing import Any
 
 from dishctl.config import RunConfig
-from dishctl.configio import override
+from dishctl.configio import drop_at_defaults, override
 from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
@@ -59,6 +59,11 @@ def _imitate_config(ctx: Ctx) -> ImitateConfig:
     }, "imitate")
 
 
+#: command-planner settings added after the shipped iteration-2 policy: hashed only when set off
+#: these values (the behaviour before they existed), so that policy keeps its identity
+COMMAND_PLANNER_HASHED_WHEN_SET = {"planner.select": "mean", "planner.mode_radius": 0.5, "mixed_env_share": 0.5}
+
+
 def _prepare(ctx: Ctx) -> Prepared:
     ic = _imitate_config(ctx)
     ctx.state["imitate"] = ic
@@ -73,7 +78,7 @@ def _prepare(ctx: Ctx) -> Prepared:
         cp = ctx.cfg.command_planner
         load_internal_model(m_art, cp.model, "cpu")  # a wrong or corrupt model fails here, not in a worker
         ctx.state["planner"] = CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id)
-        config["command_planner"] = cp.model_dump(mode="json")
+        config["command_planner"] = drop_at_defaults(cp.model_dump(mode="json"), cp, COMMAND_PLANNER_HASHED_WHEN_SET)
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 

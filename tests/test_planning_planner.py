@@ -134,7 +134,7 @@ def test_mode_selection_keeps_the_best_particles_side_of_an_obstacle():
     geo = ObstacleSet(torch.tensor([[2.0, 0.0, 0.5]]), torch.zeros(0, 5), torch.zeros(0, 5), ["c"])
     r = CollisionPenalty(geo, 0.3) + GoalDistanceReward([4.0, 0.0])
     kw = dict(n_particles=512, horizon=40, temperature=10.0, resample=False)
-    clear = []
+    clear, mean_clear = [], []
     for seed in range(3):
         mode = planner(seed=seed, select="mode", mode_radius=0.3, **kw).plan(X0, np.zeros(3), r)
         clear.append(float(geo.distance(torch.as_tensor(mode.path[:, :2])).min()))
@@ -142,4 +142,6 @@ def test_mode_selection_keeps_the_best_particles_side_of_an_obstacle():
         wide = planner(seed=seed, select="mode", mode_radius=1e6, **kw).plan(X0, np.zeros(3), r)
         mean = planner(seed=seed, **kw).plan(X0, np.zeros(3), r)
         np.testing.assert_allclose(wide.u, mean.u, atol=1e-6)
+        mean_clear.append(float(geo.distance(torch.as_tensor(mean.path[:, :2])).min()))
     assert min(clear) > 0.3 - 0.05
+    assert min(mean_clear) < 0.3 - 0.05  # the plain mean does run into the post's margin here

@@ -104,7 +104,7 @@ class NavigateConfig(StrictModel):
     crash_penalty: float = Field(1e5, ge=0, le=1e30, description="Reward penalty for a planned position inside an inflated obstacle (paper: 1e5).")
     reach_bonus: float = Field(1e4, ge=0, le=1e30, description="Reward bonus for a planned position inside the goal radius (paper: 1e4).")
     bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
-    crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / body_radius) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
+    crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / r), r the inflation radius (body_radius + clearance_margin) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
     clearance_margin: float = Field(0.0, ge=0.0, description="Extra distance [m] beyond the map's body_radius at which a planned root position counts as a crash (room for the internal model's prediction error); the contact metrics still use the physical obstacles.")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(temperature=100.0, u_bound=1.5),

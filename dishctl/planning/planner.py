@@ -252,7 +252,9 @@ class ParticlePlanner:
         if cfg.select == "mode":  # only the best history's neighbourhood (no mean across modes)
             best = int(torch.argmax(ret))
             d2 = (P[:, 1:, :2] - P[best, 1:, :2]).square().sum(-1).mean(1)  # (N,) mean squared path distance
-            logw = torch.where(d2 <= cfg.mode_radius**2, logw, torch.full_like(logw, -math.inf))
+            keep = d2 <= cfg.mode_radius**2
+            keep[best] = True  # even if its own path is NaN, the best history stays
+            logw = torch.where(keep, logw, torch.full_like(logw, -math.inf))
         W = torch.softmax(logw, 0)  # (N,) normalised
         u_star = torch.einsum("n,nkj->kj", W, U)  # (K, n_u)
         path = torch.einsum("n,nkj->kj", W, P)  # (K+1, 3)

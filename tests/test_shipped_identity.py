@@ -1,0 +1,36 @@
+"""The shipped reference policy and evaluations stay up to date with the profile and the commands in
+artifacts/reference/README.md: a config setting added later is hashed only when set off the value
+the artifacts behaved as (`dishctl.configio.drop_at_defaults`), so adding it does not turn them stale."""
+
+from pathlib import Path
+
+import pytest
+
+from dishctl.config import load_run_config
+from dishctl.configio import config_hash
+from dishctl.store import ArtifactStore
+from stages import evaluate, imitate
+from stages._common import make_ctx, prepare
+
+REPO = Path(__file__).resolve().parent.parent
+
+CASES = [
+    (imitate, 2, ["imitate.total_samples=1000000", "imitate.max_wall_s=1500"], "reference/iter-2/imitate"),
+    (evaluate, 1, ["evaluate.models=[dish,shs,sas,zaz]", "evaluate.episodes=10"], "reference/iter-1/evaluate"),
+    (evaluate, 2, ["evaluate.models=[dish]", "evaluate.iterations=[1,2]", "evaluate.episodes=10"], "reference/iter-2/evaluate"),
+]
+
+
+def _hash(stage, iteration, sets):
+    store = ArtifactStore(REPO / "artifacts")
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", *sets])
+    return config_hash(prepare(make_ctx(stage.STAGE, cfg, store, iteration, {})).config)
+
+
+@pytest.mark.parametrize("stage, iteration, sets, aid", CASES, ids=[c[3] for c in CASES])
+def test_the_shipped_artifact_is_current_and_a_new_setting_hashes_only_when_set(stage, iteration, sets, aid):
+    shipped = ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["config_hash"]
+    assert _hash(stage, iteration, sets) == shipped
+    key = "command_planner.planner" if stage is imitate else "evaluate.planner"
+    assert _hash(stage, iteration, [*sets, f"{key}.select=mean"]) == shipped
+    assert _hash(stage, iteration, [*sets, f"{key}.select=mode"]) != shipped

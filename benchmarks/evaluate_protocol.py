@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     torch.set_num_threads(1)
     from dishctl.config import RunConfig
-    from dishctl.configio import load_config, override
+    from dishctl.configio import load_config, override, parse_overrides
     from dishctl.latent.io import load_model
     from dishctl.planning.evaluate import humanoid_following
     from dishctl.rl.playback import load_policy
@@ -46,9 +46,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     cfg = load_config(RunConfig, "configs/humanoid.yaml")
     leads = [float(v) for v in a.lead_in.split(",")]
-    import yaml
-
-    sets = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    sets = parse_overrides(a.set)
     env = make_env(cfg, cfg.evaluate.episode_s + max(leads))
     models = {label: load_model(m).eval() for label, _, m in a.pair}
     policies = {label: load_policy(p) for label, p, _ in a.pair}

@@ -124,9 +124,9 @@ def main() -> None:
     if a.table is not None:
         print(table(a.table))
         return
-    import yaml
+    from dishctl.configio import parse_overrides
 
-    sets = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    sets = parse_overrides(a.set)
     r = run(a.variant, a.map, a.iter, a.episodes, a.seed, a.config, a.policy, a.model, a.label, sets)
     print(table_from(r))
     if a.out:

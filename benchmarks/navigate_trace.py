@@ -36,10 +36,9 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
 
     import torch
-    import yaml
 
     from dishctl.config import load_run_config
-    from dishctl.configio import override
+    from dishctl.configio import override, parse_overrides
     from dishctl.latent.io import load_model
     from dishctl.planning.maps import load_map
     from dishctl.planning.navigate import humanoid_navigation
@@ -48,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
 
     cfg = load_run_config(a.config)
     spec = load_map(a.map)
-    sets = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    sets = parse_overrides(a.set)
     nc = override(cfg.navigate, {"map": a.map, "episodes": a.episodes, "seed": a.seed, **sets})
     torch.set_num_threads(nc.num_threads)
     env = make_env(cfg, spec.time_limit)

@@ -9,6 +9,7 @@ field, instead of training a policy whose weights turn NaN.
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -38,13 +39,17 @@ def _field_default_model(field: Any) -> BaseModel | None:
     if isinstance(default, BaseModel):
         return default
     factory = getattr(field, "default_factory", None)
-    if factory is None:
+    if factory is None or _takes_arguments(factory):  # a factory of the validated data: nothing to lay under
         return None
-    try:
-        made = factory()
-    except TypeError:  # a factory that takes the validated data
-        return None
+    made = factory()
     return made if isinstance(made, BaseModel) else None
+
+
+def _takes_arguments(fn: Any) -> bool:
+    try:
+        return bool(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):  # a builtin without a signature (list, dict): no arguments needed
+        return False
 
 
 class StrictModel(BaseModel):

@@ -66,6 +66,11 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return parts, value
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """`--set` items -> {'a.b.c': value}, the dotted-key updates `override` takes."""
+    return {".".join(parts): value for parts, value in map(parse_override, items)}
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     """Apply `--set dotted.key=value` overrides to a nested dict (copy)."""
     out = json.loads(json.dumps(data, default=str))

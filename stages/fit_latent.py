@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from dishctl.config import RunConfig
-from dishctl.configio import override
+from dishctl.configio import drop_at_defaults, override
 from dishctl.registry import DISH, MODELS
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage, tensorboard_scalars
@@ -61,8 +61,6 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
 def _hashed_config(fc: Any) -> dict[str, Any]:
     """The fit's config as hashed: without the run-length guards and execution choices, and without
     each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as."""
-    from dishctl.configio import drop_at_defaults
-
     return drop_at_defaults(fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"}), fc,
                             _HASHED_WHEN_SET)
 

@@ -150,10 +150,10 @@ class CollisionPenalty(TaskReward):
         return d
 
     def __call__(self, k, p, yaw):
-        hit = self.crashed(p).to(p.dtype)
-        if self.depth_weight > 0.0:
-            return -self.penalty * hit * (1.0 + self.depth_weight / self.body_radius * self.depth(p))
-        return -self.penalty * hit
+        if self.depth_weight > 0.0:  # depth > 0 is exactly crashed(p): one distance pass
+            d = self.depth(p)
+            return -self.penalty * (d > 0).to(p.dtype) * (1.0 + self.depth_weight / self.body_radius * d)
+        return -self.penalty * self.crashed(p).to(p.dtype)
 
 
 class GoalReachedBonus(TaskReward):

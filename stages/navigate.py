@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dishctl.config import RunConfig
-from dishctl.configio import override
+from dishctl.configio import drop_at_defaults, override
 from dishctl.planning.config import NavigateConfig
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
@@ -47,6 +47,10 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
         Need("model", ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), "fit-latent")]
 
 
+#: settings added after the shipped navigation artifacts: hashed only when set off these values
+NAVIGATE_HASHED_WHEN_SET = {"lead_in_s": 0.0, "goal_distance": "euclidean", "route_margin": 0.0}
+
+
 def _prepare(ctx: Ctx) -> Prepared:
     """Bad input fails here, before any simulation: the map, the policy, the model and its kind."""
     from dishctl.planning.maps import load_map
@@ -59,7 +63,7 @@ def _prepare(ctx: Ctx) -> Prepared:
                      model=load_internal_model(m_art, nc.model, ctx.device))
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
-    return Prepared({"navigate": {**nc.model_dump(mode="json"), "map": spec.name}, "map": spec.model_dump(mode="json"),
+    return Prepared({"navigate": {**drop_at_defaults(nc.model_dump(mode="json"), nc, NAVIGATE_HASHED_WHEN_SET), "map": spec.name}, "map": spec.model_dump(mode="json"),
                      "env": ctx.cfg.env.model_dump(mode="json"), "policy": ctx.opts["policy"]},
                     ([p_art] if p_art is not None else []) + [m_art])
 

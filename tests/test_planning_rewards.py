@@ -10,6 +10,7 @@ from dishctl.planning.geometry import Bounds2D, ObstacleSet
 from dishctl.planning.maps import load_map
 from dishctl.planning.rewards import (
     CollisionPenalty,
+    GeodesicGoalReward,
     GoalDistanceReward,
     GoalReachedBonus,
     SumReward,
@@ -94,3 +95,51 @@ def test_navigation_reward_is_the_sum_of_its_parts():
     assert navigation_reward(spec, clearance_margin=0.25)(1, q, torch.zeros(1)) == pytest.approx(-((goal[0] - 0.3) ** 2) - 1e5)
     both = GoalDistanceReward(goal) + GoalReachedBonus(goal, spec.goal.radius)
     assert torch.allclose(both(1, p, torch.zeros(4)), GoalDistanceReward(goal)(1, p, None) + GoalReachedBonus(goal, 0.5)(1, p, None))
+
+
+def test_geodesic_goal_distance_is_the_straight_line_on_an_empty_map():
+    bounds = Bounds2D(-5.0, 5.0, -5.0, 5.0)
+    g = GeodesicGoalReward(ObstacleSet.empty(), (3.0, 0.0), 0.1, bounds, inflate=0.3, edge_is_wall=False)
+    p = torch.tensor([[-3.0, 0.0], [3.0, -3.0], [0.0, 2.0]])
+    euclid = torch.linalg.vector_norm(p - torch.tensor([3.0, 0.0]), dim=1)
+    # 8-neighbour grid paths are at most 1 / cos(22.5 deg) - 1 = 8 % longer than the straight line
+    # (exact along the axes and diagonals), and the goal disc is reached at its radius
+    d = g.distance(p)
+    assert torch.all(d <= euclid * 1.083 + 0.01) and torch.all(d >= euclid - 0.11)
+    assert abs(float(d[0]) - 5.9) < 0.06  # along the axis: 6 m to the centre less the 0.1 m disc
+    r = g(0, p, torch.zeros(3))
+    assert torch.allclose(r, -d**2)
+
+
+def test_geodesic_goal_distance_routes_round_a_wall_and_not_through_a_narrow_gap():
+    bounds = Bounds2D(-4.0, 4.0, -4.0, 4.0)
+    # a wall along x = 0 from y = -2 to y = 2 between the start (-2, 0) and the goal (2, 0)
+    wall = ObstacleSet(torch.zeros(0, 3), torch.tensor([[0.0, 0.0, 0.1, 2.0, 0.0]]), torch.zeros(0, 5), ["wall"])
+    g = GeodesicGoalReward(wall, (2.0, 0.0), 0.1, bounds, inflate=0.3, edge_is_wall=True)
+    d = float(g.distance(torch.tensor([[-2.0, 0.0]]))[0])
+    # round an end of the wall at clearance 0.3: at least 2 x hypot(2, 2.3) - 0.1 = 5.99 m, far above the 4 m straight line
+    assert 5.9 < d < 6.6
+    assert g.routed[g.routed.shape[0] // 2, g.routed.shape[1] // 2] == False  # noqa: E712  (the wall's centre)
+    # two walls leaving a 0.4 m gap at y = 0: routable at inflate 0.15 (gap > 2 x 0.15), not at 0.3
+    walls = ObstacleSet(torch.zeros(0, 3), torch.tensor([[0.0, 2.2, 0.1, 2.0, 0.0], [0.0, -2.2, 0.1, 2.0, 0.0]]),
+                        torch.zeros(0, 5), ["n", "s"])
+    wide = Bounds2D(-4.0, 4.0, -4.2, 4.2)
+    start = torch.tensor([[-2.0, 0.0]])
+    open_gap = GeodesicGoalReward(walls, (2.0, 0.0), 0.1, wide, inflate=0.15)
+    shut = GeodesicGoalReward(walls, (2.0, 0.0), 0.1, wide, inflate=0.3)
+    i, j = round((-2.0 - wide.x_min) / 0.05), round((0.0 - wide.y_min) / 0.05)
+    assert open_gap.routed[i, j] and float(open_gap.distance(start)[0]) < 4.1
+    assert not shut.routed[i, j]  # the start's side is cut off: no route through a 0.4 m gap at 0.3 m clearance
+    # off every route the distance is the nearest routed cell's plus the straight line to it: finite, never below the straight line
+    assert 3.85 < float(shut.distance(start)[0]) < 1e3
+
+
+def test_navigation_reward_geodesic_option_and_its_bad_input():
+    spec = load_map("bugtrap")
+    p = torch.tensor([[float(spec.start.x), float(spec.start.y)]])
+    euclid = navigation_reward(spec)
+    geo = navigation_reward(spec, goal_distance="geodesic")
+    # inside the trap the route to the goal is longer than the straight line
+    assert float(geo(0, p, torch.zeros(1))[0]) < float(euclid(0, p, torch.zeros(1))[0])
+    with pytest.raises(ValueError, match="goal_distance"):
+        navigation_reward(spec, goal_distance="manhattan")

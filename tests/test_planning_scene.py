@@ -93,3 +93,41 @@ def test_place_reference_puts_the_clip_on_the_walker_pose():
         assert np.abs(after - expect).max() < 1e-6
     finally:
         env.close()
+
+
+def test_a_running_start_begins_behind_the_start_by_the_clip_s_own_walk():
+    """navigate.lead_in_s: the reset moves back along the start heading by the straight clip's
+    displacement over the lead-in, which is then walked (10 model steps of history for 1 s)."""
+    from dishctl.planning.navigate import running_start
+    from dishctl.rl.playback import c_stdout_to_stderr
+    from dishctl.sim.config import EnvConfig
+    from dishctl.sim.env import HumanoidImitationEnv
+
+    class Model:
+        dt, control = 0.1, "h"
+
+    with c_stdout_to_stderr():
+        env = HumanoidImitationEnv(EnvConfig())
+    resets = []
+    reset = env.reset
+
+    def spy(seed=None, options=None):
+        resets.append(tuple(options["planar_pose"]))
+        return reset(seed=seed, options=options)
+
+    env.reset = spy
+    try:
+        start = (2.0, 1.0, np.pi)  # facing -X
+        obs, info, history = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 0.0, Model())
+        assert history is None and resets == [start]
+        resets.clear()
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 1.0, Model())
+        assert len(resets) == 2 and resets[0] == start
+        back = np.asarray(resets[1])
+        d = np.asarray(start[:2]) - back[:2]  # the clip's walk over 1 s, along the start heading (-X)
+        assert back[2] == start[2] and 0.6 < -d[0] < 1.0 and abs(d[1]) < 0.15
+        assert x.shape == (10, len(info["features"])) and u.shape == (10, 1) and np.all(u == 0.0)
+        with pytest.raises(ValueError, match="lead_in_s"):
+            running_start(env, None, start, 0, 0.25, 1.0, Model())
+    finally:
+        env.close()

@@ -9,7 +9,7 @@ import pytest
 from dishctl.config import load_run_config
 from dishctl.configio import config_hash
 from dishctl.store import ArtifactStore
-from stages import evaluate, imitate
+from stages import evaluate, imitate, navigate
 from stages._common import make_ctx, prepare
 
 REPO = Path(__file__).resolve().parent.parent
@@ -21,10 +21,10 @@ CASES = [
 ]
 
 
-def _hash(stage, iteration, sets):
+def _hash(stage, iteration, sets, opts=None):
     store = ArtifactStore(REPO / "artifacts")
     cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", *sets])
-    return config_hash(prepare(make_ctx(stage.STAGE, cfg, store, iteration, {})).config)
+    return config_hash(prepare(make_ctx(stage.STAGE, cfg, store, iteration, opts or {})).config)
 
 
 @pytest.mark.parametrize("stage, iteration, sets, aid", CASES, ids=[c[3] for c in CASES])
@@ -34,3 +34,18 @@ def test_the_shipped_artifact_is_current_and_a_new_setting_hashes_only_when_set(
     key = "command_planner.planner" if stage is imitate else "evaluate.planner"
     assert _hash(stage, iteration, [*sets, f"{key}.select=mean"]) == shipped
     assert _hash(stage, iteration, [*sets, f"{key}.select=mode"]) != shipped
+
+
+NAV = [(1, "bugtrap", "particle", "dish"), (1, "bugtrap", "greedy", "shs"), (1, "cluttered", "particle", "shs"),
+       (2, "bugtrap", "particle", "dish"), (2, "cluttered", "particle", "dish")]
+
+
+@pytest.mark.parametrize("iteration, map_name, planner, model", NAV, ids=[f"iter-{c[0]}/{'-'.join(c[1:])}" for c in NAV])
+def test_the_shipped_navigation_is_current_and_a_running_start_hashes_only_when_set(iteration, map_name, planner, model):
+    aid = f"reference/iter-{iteration}/navigate-{map_name}-{planner}-{model}"
+    shipped = ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["config_hash"]
+    opts = {"map_name": map_name, "planner": planner, "model": model}
+    sets = ["navigate.episodes=10"]
+    assert _hash(navigate, iteration, sets, opts) == shipped
+    assert _hash(navigate, iteration, [*sets, "navigate.lead_in_s=0.0"], opts) == shipped
+    assert _hash(navigate, iteration, [*sets, "navigate.lead_in_s=1.0"], opts) != shipped

@@ -106,6 +106,17 @@ class NavigateConfig(StrictModel):
     bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
     crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / r), r the inflation radius (body_radius + clearance_margin) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
     clearance_margin: float = Field(0.0, ge=0.0, description="Extra distance [m] beyond the map's body_radius at which a planned root position counts as a crash (room for the internal model's prediction error); the contact metrics still use the physical obstacles.")
+    goal_distance: Literal["euclidean", "geodesic"] = Field(
+        "euclidean", description="The reward's distance to the goal: 'euclidean' -|p_goal - p_k|^2 (the paper's); 'geodesic' "
+        "-d_geo(p_k)^2, the length of the shortest route round the obstacles that keeps body_radius + clearance_margin + "
+        "route_margin from them (a cost-to-go that knows the map, so a pocket with the goal beyond it is no local optimum; "
+        "dishctl.planning.rewards.GeodesicGoalReward). Not the paper's: with it even the greedy planner has a route out of the bug trap.")
+    route_margin: float = Field(0.0, ge=0.0, le=5.0, description="Under goal_distance 'geodesic': extra clearance [m] a route keeps beyond the crash radius, so a gap narrower than 2 x (body_radius + clearance_margin + route_margin) is no route.")
+    lead_in_s: float = Field(
+        0.0, ge=0.0, le=5.0, description="Running start [s]: the humanoid is reset this long behind the map's start (by the straight clip's "
+        "own displacement over that time, along the start heading) and walks it under pi(a|s,h) at the straight task's command, so the "
+        "episode begins near the start pose in mid-gait and the first plans infer the state from a real history (as `evaluate.lead_in_s`); "
+        "the lead-in is not scored. 0 = start from the reset frame at the start pose.")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(temperature=100.0, u_bound=1.5),
         description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 100: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "

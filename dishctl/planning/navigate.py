@@ -48,15 +48,18 @@ def run_navigation_episode(
     cfg: NavigateConfig,
     generator: torch.Generator,
     on_step: Callable[[float, Plant], None] | None = None,
+    history: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EpisodeResult:
-    """One episode from the plant's current state (already placed at the map's start)."""
+    """One episode from the plant's current state (already placed at the map's start), with the
+    model-step `history` before it (a running start's frames and commands) when there is one."""
     ccfg = cfg.controller
     if model.control == "a" and not ccfg.apply_sequence:
         ccfg = ccfg.model_copy(update={"apply_sequence": True})
     reward = navigation_reward(spec, cfg.crash_penalty, cfg.reach_bonus, cfg.bounds_are_walls, cfg.clearance_margin,
-                                cfg.crash_depth_weight)
+                                cfg.crash_depth_weight, cfg.goal_distance, cfg.route_margin)
     ctl = HierarchicalController(model, planner_config(cfg), ccfg, generator)
-    return ctl.run(plant, reward, spec.time_limit, goal=spec.goal_xy, goal_radius=spec.goal.radius, on_step=on_step)
+    return ctl.run(plant, reward, spec.time_limit, goal=spec.goal_xy, goal_radius=spec.goal.radius, on_step=on_step,
+                   history=history)
 
 
 def navigation_metrics(res: EpisodeResult, spec: MapSpec) -> dict:
@@ -176,7 +179,7 @@ def humanoid_navigation(
     """cfg.episodes navigation episodes of the physics humanoid on `spec` (obstacles built into
     `env`'s scene once). Episode e starts at the map's start pose on the straight clip with a start
     phase from seed cfg.seed + e. Returns (metrics rows, results, video frames of episode 0)."""
-    from dishctl.planning.scene import HumanoidPlant, attach_map, render_topdown, reset_at
+    from dishctl.planning.scene import HumanoidPlant, attach_map, render_topdown
 
     if not env.obstacle_bodies:
         attach_map(env, spec)
@@ -186,7 +189,7 @@ def humanoid_navigation(
     for e in range(cfg.episodes):
         seed = cfg.seed + e
         phase = float(np.random.default_rng(seed).random())
-        obs, info = reset_at(env, spec.start.pose, seed, task=1, phase=phase)
+        obs, info, history = running_start(env, policy, spec.start.pose, seed, phase, cfg.lead_in_s, model)
         plant = HumanoidPlant(env, policy if model.control == "h" else None, obs, info, control=model.control)
         on_step = None
         if video and e == 0:
@@ -198,9 +201,32 @@ def humanoid_navigation(
                 if counter["n"] % every == 0:
                     frames.append(render_topdown(env))
 
-        res = run_navigation_episode(model, plant, spec, cfg, torch.Generator().manual_seed(seed), on_step=on_step)
+        res = run_navigation_episode(model, plant, spec, cfg, torch.Generator().manual_seed(seed), on_step=on_step,
+                                     history=history)
         rows.append({"episode": e, "seed": seed, **navigation_metrics(res, spec)})
         results.append(res)
         if progress is not None:
             progress(e + 1, cfg.episodes, f"navigate {spec.name}")
     return rows, results, frames
+
+
+def running_start(env, policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | None, start, seed: int, phase: float,
+                  seconds: float, model: InternalModel) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
+    """Reset `env` for a navigation episode from planar pose `start` on the straight clip at `phase`.
+    With `seconds` > 0 the reset is moved back along the start heading by the clip's own displacement
+    over `seconds` and the humanoid walks that long under pi(a|s,h) at the straight task's command
+    (`dishctl.planning.evaluate.lead_in`), so it begins near `start` in mid-gait. Returns (obs, info,
+    history): history (model-step frames and the controls between them) is None without a lead-in."""
+    from dishctl.planning.evaluate import lead_in
+    from dishctl.planning.scene import reference_path, reset_at
+
+    obs, info = reset_at(env, start, seed, task=1, phase=phase)
+    if seconds <= 0:
+        return obs, info, None
+    if policy is None:
+        raise ValueError("navigate.lead_in_s > 0 needs the policy pi(a|s,h) to walk the running start")
+    path = reference_path(env, seconds, dt=min(0.1, seconds))
+    back = np.asarray(start, dtype=np.float64).copy()
+    back[:2] -= path[-1] - path[0]
+    obs, info = reset_at(env, back, seed, task=1, phase=phase)
+    return lead_in(env, policy, obs, info, seconds, model.dt, record_actions=model.control == "a")

@@ -7,6 +7,8 @@ the time of day (a reference path) are re-anchored at every replanning with `at(
 
 - `TrackingReward`: r_k = -|p_ref(t0 + k dt) - p_k|^2 (trajectory following).
 - `GoalDistanceReward`: r_k = -|p_goal - p_k|^2.
+- `GeodesicGoalReward`: r_k = -d_geo(p_k)^2, the length of the shortest route round the obstacles
+  (an option, not the paper's).
 - `CollisionPenalty`: r_k = -1e5 * is_crashed(p_k), obstacles inflated by a body radius.
 - `GoalReachedBonus`: r_k = +1e4 * is_reached(p_k).
 - `navigation_reward(map)`: the sum of the last three (the paper's navigation reward).
@@ -106,6 +108,81 @@ class GoalDistanceReward(TaskReward):
         return -self.weight * ((p - self.goal) ** 2).sum(-1)
 
 
+class GeodesicGoalReward(TaskReward):
+    """r_k = -weight * d_geo(p_k)^2: the squared length of the shortest path to the goal that keeps
+    `inflate` [m] from every obstacle (and, with `bounds`, from the arena edge), instead of the
+    straight-line distance. Not the paper's reward (an option of `dishctl navigate`): a cost-to-go
+    that knows the map, so a pocket the goal lies beyond is no longer a local optimum, and a gap
+    narrower than 2 x inflate is no route.
+
+    d_geo is computed once, by Dijkstra's algorithm on a grid of `resolution` [m] (8-neighbour
+    moves) from the cells inside the goal disc, and read at the particles by bilinear
+    interpolation. A cell off every route (inside the inflation, or cut off) gets the distance of
+    the nearest routed cell plus the straight line to it, so the reward stays finite and still
+    points out of the obstacle."""
+
+    def __init__(self, obstacles: ObstacleSet, goal, goal_radius: float, bounds: Bounds2D, inflate: float,
+                 resolution: float = 0.05, weight: float = 1.0, edge_is_wall: bool = True):
+        from scipy import ndimage
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        if resolution <= 0:
+            raise ValueError(f"GeodesicGoalReward: resolution must be > 0, got {resolution}")
+        self.weight, self.res = float(weight), float(resolution)
+        self.x0, self.y0 = float(bounds.x_min), float(bounds.y_min)
+        nx = int(math.ceil((bounds.x_max - bounds.x_min) / self.res)) + 1
+        ny = int(math.ceil((bounds.y_max - bounds.y_min) / self.res)) + 1
+        gx, gy = np.meshgrid(self.x0 + self.res * np.arange(nx), self.y0 + self.res * np.arange(ny), indexing="ij")
+        pts = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], axis=1), dtype=torch.float32)
+        free = np.ones(nx * ny, dtype=bool)
+        if obstacles.n:
+            free &= obstacles.distance(pts).numpy() >= inflate
+        if edge_is_wall:
+            free &= bounds.inside_distance(pts).numpy() >= inflate
+        goal = np.asarray(goal, dtype=np.float64).reshape(2)
+        at_goal = ((pts.numpy() - goal) ** 2).sum(1) <= max(float(goal_radius), self.res) ** 2
+        free |= at_goal
+        free = free.reshape(nx, ny)
+        idx = np.arange(nx * ny).reshape(nx, ny)
+        rows, cols, w = [], [], []
+        for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            a = free[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
+            b = free[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
+            ia = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
+            ib = idx[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
+            both = a & b
+            rows.append(ia[both])
+            cols.append(ib[both])
+            w.append(np.full(int(both.sum()), self.res * math.hypot(dx, dy)))
+        r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+        graph = coo_matrix((ww, (r, c)), shape=(nx * ny, nx * ny)).tocsr()
+        d = dijkstra(graph, directed=False, indices=np.flatnonzero(at_goal), min_only=True).reshape(nx, ny)
+        routed = np.isfinite(d)
+        if not routed.any():
+            raise ValueError("GeodesicGoalReward: the goal disc has no free cell")
+        edt, (ix, iy) = ndimage.distance_transform_edt(~routed, return_indices=True)
+        d = np.where(routed, d, d[ix, iy] + edt * self.res)
+        self.table = torch.as_tensor(d, dtype=torch.float32)  # (nx, ny) metres
+        self.routed = routed
+
+    def distance(self, p: torch.Tensor) -> torch.Tensor:
+        """d_geo at p (N, 2) [m], bilinear between grid points, held at the grid's edge."""
+        if self.table.device != p.device:
+            self.table = self.table.to(p.device)
+        nx, ny = self.table.shape
+        fx = ((p[:, 0] - self.x0) / self.res).clamp(0, nx - 1.000001)
+        fy = ((p[:, 1] - self.y0) / self.res).clamp(0, ny - 1.000001)
+        i, j = fx.floor().long(), fy.floor().long()
+        ax, ay = fx - i, fy - j
+        t = self.table
+        return ((1 - ax) * (1 - ay) * t[i, j] + ax * (1 - ay) * t[i + 1, j]
+                + (1 - ax) * ay * t[i, j + 1] + ax * ay * t[i + 1, j + 1])
+
+    def __call__(self, k, p, yaw):
+        return -self.weight * self.distance(p) ** 2
+
+
 class CollisionPenalty(TaskReward):
     """r_k = -penalty * is_crashed(p_k): inside an obstacle inflated by `body_radius`, or (with
     `bounds`) closer than `body_radius` to the arena edge. With `depth_weight` > 0 a crashed
@@ -171,14 +248,24 @@ class GoalReachedBonus(TaskReward):
 
 
 def navigation_reward(spec, crash_penalty: float = 1e5, reach_bonus: float = 1e4, bounds_are_walls: bool = True,
-                      clearance_margin: float = 0.0, crash_depth_weight: float = 0.0) -> TaskReward:
+                      clearance_margin: float = 0.0, crash_depth_weight: float = 0.0, goal_distance: str = "euclidean",
+                      route_margin: float = 0.0) -> TaskReward:
     """r_k = -|p_goal - p_k|^2 - 1e5 is_crashed + 1e4 is_reached (App. Eq. navigation) for a
     `dishctl.planning.maps.MapSpec`; a planned position crashes within body_radius +
-    clearance_margin of an obstacle (the margin: room for the model's prediction error)."""
+    clearance_margin of an obstacle (the margin: room for the model's prediction error). With
+    goal_distance 'geodesic' the first term is -d_geo(p_k)^2 (`GeodesicGoalReward`) along routes that
+    keep body_radius + clearance_margin + route_margin from the obstacles."""
     goal = spec.goal_xy
     r = float(spec.body_radius) + float(clearance_margin)
+    if goal_distance == "geodesic":
+        to_goal: TaskReward = GeodesicGoalReward(spec.obstacle_set(), goal, spec.goal.radius, spec.bounds2d(),
+                                                 r + float(route_margin), edge_is_wall=bounds_are_walls)
+    elif goal_distance == "euclidean":
+        to_goal = GoalDistanceReward(goal)
+    else:
+        raise ValueError(f"goal_distance must be 'euclidean' or 'geodesic', got {goal_distance!r}")
     return (
-        GoalDistanceReward(goal)
+        to_goal
         + CollisionPenalty(spec.obstacle_set(), r, crash_penalty, spec.bounds2d() if bounds_are_walls else None,
                            crash_depth_weight)
         + GoalReachedBonus(goal, spec.goal.radius, reach_bonus)

@@ -143,12 +143,12 @@ class GeodesicGoalReward(TaskReward):
         goal = np.asarray(goal, dtype=np.float64).reshape(2)
         at_goal = ((pts.numpy() - goal) ** 2).sum(1) <= max(float(goal_radius), self.res) ** 2
         free |= at_goal
-        free = free.reshape(nx, ny)
+        grid = free.reshape(nx, ny)
         idx = np.arange(nx * ny).reshape(nx, ny)
         rows, cols, w = [], [], []
         for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            a = free[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
-            b = free[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
+            a = grid[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
+            b = grid[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
             ia = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
             ib = idx[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
             both = a & b

@@ -109,6 +109,9 @@ def test_geodesic_goal_distance_is_the_straight_line_on_an_empty_map():
     assert abs(float(d[0]) - 5.9) < 0.06  # along the axis: 6 m to the centre less the 0.1 m disc
     r = g(0, p, torch.zeros(3))
     assert torch.allclose(r, -d**2)
+    # on and beyond the grid's far edges the value is held at the edge's
+    edge = g.distance(torch.tensor([[5.0, 5.0], [7.0, 9.0], [-6.0, -5.0], [-5.0, -5.0]]))
+    assert torch.isfinite(edge).all() and torch.allclose(edge[0], edge[1]) and torch.allclose(edge[2], edge[3])
 
 
 def test_geodesic_goal_distance_routes_round_a_wall_and_not_through_a_narrow_gap():

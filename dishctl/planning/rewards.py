@@ -171,9 +171,10 @@ class GeodesicGoalReward(TaskReward):
         if self.table.device != p.device:
             self.table = self.table.to(p.device)
         nx, ny = self.table.shape
-        fx = ((p[:, 0] - self.x0) / self.res).clamp(0, nx - 1.000001)
-        fy = ((p[:, 1] - self.y0) / self.res).clamp(0, ny - 1.000001)
-        i, j = fx.floor().long(), fy.floor().long()
+        fx = ((p[:, 0] - self.x0) / self.res).clamp(0, nx - 1)
+        fy = ((p[:, 1] - self.y0) / self.res).clamp(0, ny - 1)
+        # the cell's lower corner, at most the second-last grid point (at the far edge: ax or ay = 1)
+        i, j = fx.floor().long().clamp(max=nx - 2), fy.floor().long().clamp(max=ny - 2)
         ax, ay = fx - i, fy - j
         t = self.table
         return ((1 - ax) * (1 - ay) * t[i, j] + ax * (1 - ay) * t[i + 1, j]

@@ -304,16 +304,20 @@ class Report:
             eps = m.get("episodes", [])
             ttg = [e["time_to_goal"] for e in eps if e.get("success") and e.get("time_to_goal") is not None]
             it = a.manifest.get("iteration", 1)
-            rows.append([m.get("map", cfg.get("map")), cfg.get("planner_kind", "?"), model_label(cfg.get("model", "?"), it),
+            goal = cfg.get("goal_distance", "euclidean")
+            goal = f"geodesic, margin {_f(cfg.get('route_margin', 0.0), 2)} m" if goal == "geodesic" else "euclidean (paper)"
+            rows.append([m.get("map", cfg.get("map")), cfg.get("planner_kind", "?"), model_label(cfg.get("model", "?"), it), goal,
                          f"{s.get('successes', 0)}/{s.get('episodes', len(eps))}", _mean_std(ttg, 1) if ttg else "–",
                          _f(s.get("path_length_mean"), 1), s.get("collisions", "–"), s.get("falls", "–"),
                          _f(s.get("min_clearance"), 2), self.use(a)])
             g = self.fig(a, "navigate.png", f"{m.get('map')} {cfg.get('planner_kind')} {cfg.get('model')}")
             if g:
                 figs.append(g)
-        lines += _table(["map", "planner", "model", "success", "time to goal [s]", "path [m]", "collisions",
+        lines += _table(["map", "planner", "model", "goal distance", "success", "time to goal [s]", "path [m]", "collisions",
                          "falls", "min clearance [m]", "artifact"], rows)
-        lines += ["", "Success = goal reached with no fall (collisions counted separately). Paper: the "
+        lines += ["", "Success = goal reached with no fall (collisions counted separately). Goal distance: the "
+                  "reward's -|p_goal - p|^2 (the paper's), or the option `navigate.goal_distance: geodesic` (the squared "
+                  "length of the shortest route round the obstacles at the given extra clearance; not the paper's). Paper: the "
                   "bug trap and the cluttered map are solved by DISH (Fig. 'planning'), no rates given.", ""]
         return lines + figs + [""]
 

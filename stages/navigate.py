@@ -2,7 +2,7 @@
 
 Reads: a map YAML (`--map`, bare names resolve against configs/maps/), <run>/iter-<l>/imitate and
 <run>/iter-<l>/fit-latent-<model>. Everything is validated before any simulation starts.
-Writes: <run>/iter-<l>/navigate-<map>-<planner>-<model>/ with metrics.json, episodes.csv, the
+Writes: <run>/iter-<l>/navigate-<map>-<planner>-<model>[-geodesic]/ with metrics.json, episodes.csv, the
 top-down plot navigate.png and, with --video, navigate.mp4.
 """
 
@@ -34,7 +34,9 @@ def _key(cfg: RunConfig, iteration: int, opts: Opts) -> ArtifactKey:
     from dishctl.planning.maps import load_map
 
     nc = _navigate_config(cfg, opts)
-    return ArtifactKey(cfg.run, iteration, "navigate", variant=f"{load_map(nc.map).name}-{nc.planner_kind}-{nc.model}")
+    # the paper's reward keeps the plain name; the geodesic goal distance (an option) is its own artifact beside it
+    reward = "" if nc.goal_distance == "euclidean" else f"-{nc.goal_distance}"
+    return ArtifactKey(cfg.run, iteration, "navigate", variant=f"{load_map(nc.map).name}-{nc.planner_kind}-{nc.model}{reward}")
 
 
 def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:

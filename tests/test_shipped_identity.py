@@ -49,3 +49,13 @@ def test_the_shipped_navigation_is_current_and_a_running_start_hashes_only_when_
     assert _hash(navigate, iteration, sets, opts) == shipped
     assert _hash(navigate, iteration, [*sets, "navigate.lead_in_s=0.0"], opts) == shipped
     assert _hash(navigate, iteration, [*sets, "navigate.lead_in_s=1.0"], opts) != shipped
+    assert _hash(navigate, iteration, [*sets, "navigate.goal_distance=euclidean", "navigate.route_margin=0.0"], opts) == shipped
+    assert _hash(navigate, iteration, [*sets, "navigate.goal_distance=geodesic"], opts) != shipped
+
+
+def test_the_geodesic_goal_distance_is_an_artifact_beside_the_paper_s_reward():
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference"])
+    opts = {"map_name": "cluttered", "planner": "particle", "model": "dish", "video": False}
+    assert navigate._key(cfg, 2, opts).id == "reference/iter-2/navigate-cluttered-particle-dish"
+    geo = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", "navigate.goal_distance=geodesic"])
+    assert navigate._key(geo, 2, opts).id == "reference/iter-2/navigate-cluttered-particle-dish-geodesic"

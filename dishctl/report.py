@@ -310,7 +310,7 @@ class Report:
                          f"{s.get('successes', 0)}/{s.get('episodes', len(eps))}", _mean_std(ttg, 1) if ttg else "–",
                          _f(s.get("path_length_mean"), 1), s.get("collisions", "–"), s.get("falls", "–"),
                          _f(s.get("min_clearance"), 2), self.use(a)])
-            g = self.fig(a, "navigate.png", f"{m.get('map')} {cfg.get('planner_kind')} {cfg.get('model')}")
+            g = self.fig(a, "navigate.png", f"{m.get('map')} {cfg.get('planner_kind')} {cfg.get('model')}, goal distance {goal}")
             if g:
                 figs.append(g)
         lines += _table(["map", "planner", "model", "goal distance", "success", "time to goal [s]", "path [m]", "collisions",

@@ -306,6 +306,8 @@ class Report:
             it = a.manifest.get("iteration", 1)
             goal = cfg.get("goal_distance", "euclidean")
             goal = f"geodesic, margin {_f(cfg.get('route_margin', 0.0), 2)} m" if goal == "geodesic" else "euclidean (paper)"
+            if float(cfg.get("lead_in_s", 0.0) or 0.0) > 0:
+                goal += f"; running start {_f(cfg['lead_in_s'], 1)} s"
             rows.append([m.get("map", cfg.get("map")), cfg.get("planner_kind", "?"), model_label(cfg.get("model", "?"), it), goal,
                          f"{s.get('successes', 0)}/{s.get('episodes', len(eps))}", _mean_std(ttg, 1) if ttg else "–",
                          _f(s.get("path_length_mean"), 1), s.get("collisions", "–"), s.get("falls", "–"),
@@ -317,7 +319,8 @@ class Report:
                          "falls", "min clearance [m]", "artifact"], rows)
         lines += ["", "Success = goal reached with no fall (collisions counted separately). Goal distance: the "
                   "reward's -|p_goal - p|^2 (the paper's), or the option `navigate.goal_distance: geodesic` (the squared "
-                  "length of the shortest route round the obstacles at the given extra clearance; not the paper's). Paper: the "
+                  "length of the shortest route round the obstacles at the given extra clearance; not the paper's); a running start "
+                  "(`navigate.lead_in_s`) walks the humanoid in from behind the start first. Paper: the "
                   "bug trap and the cluttered map are solved by DISH (Fig. 'planning'), no rates given.", ""]
         return lines + figs + [""]
 

@@ -147,13 +147,12 @@ class GeodesicGoalReward(TaskReward):
         idx = np.arange(nx * ny).reshape(nx, ny)
         rows, cols, w = [], [], []
         for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            a = grid[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
-            b = grid[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
-            ia = idx[max(0, -dx):nx - max(0, dx), max(0, -dy):ny - max(0, dy)]
-            ib = idx[max(0, dx):nx - max(0, -dx) or None, max(0, dy):ny - max(0, -dy) or None]
-            both = a & b
-            rows.append(ia[both])
-            cols.append(ib[both])
+            # every cell `src` and its neighbour `dst` at (+dx, +dy), as two aligned views of the grid
+            src = (slice(max(0, -dx), nx - max(0, dx)), slice(max(0, -dy), ny - max(0, dy)))
+            dst = (slice(max(0, dx), nx - max(0, -dx)), slice(max(0, dy), ny - max(0, -dy)))
+            both = grid[src] & grid[dst]
+            rows.append(idx[src][both])
+            cols.append(idx[dst][both])
             w.append(np.full(int(both.sum()), self.res * math.hypot(dx, dy)))
         r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
         graph = coo_matrix((ww, (r, c)), shape=(nx * ny, nx * ny)).tocsr()

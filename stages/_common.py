@@ -322,3 +322,16 @@ def get_stage(name: str) -> Stage:
     if name not in stages:
         raise NotBuiltError(f"stage {name!r} is not built yet (declared: {', '.join(stages)})")
     return stages[name]
+
+
+#: env settings added after the shipped artifacts were made: hashed only when set off these values
+#: (the behaviour before they existed), so every shipped artifact keeps its identity
+ENV_HASHED_WHEN_SET: dict[str, Any] = {"sync_every_cycles": 1}
+
+
+def env_identity(cfg: RunConfig) -> dict[str, Any]:
+    """The env config as it enters an artifact's config hash (`ENV_HASHED_WHEN_SET` dropped at their
+    defaults)."""
+    from dishctl.configio import drop_at_defaults
+
+    return drop_at_defaults(cfg.env.model_dump(mode="json"), cfg.env, ENV_HASHED_WHEN_SET)

@@ -13,7 +13,7 @@ from dishctl.config import RunConfig
 from dishctl.configio import override
 from dishctl.errors import DataError
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
 from stages._inputs import CHECKPOINT_FILE, ROLLOUTS_FILE, policy_need
 
 
@@ -27,7 +27,7 @@ def _prepare(ctx: Ctx) -> Prepared:
     ctx.state["collect"] = cc
     inputs = [a for a in ctx.found.values() if a is not None]
     policy = ctx.opts["policy"]
-    return Prepared({"collect": cc.model_dump(mode="json"), "env": ctx.cfg.env.model_dump(mode="json"),
+    return Prepared({"collect": cc.model_dump(mode="json"), "env": env_identity(ctx.cfg),
                      "policy": policy if not inputs else "imitate"}, inputs)
 
 

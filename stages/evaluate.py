@@ -18,7 +18,7 @@ from dishctl.config import RunConfig
 from dishctl.configio import drop_at_defaults, override
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
 from stages._inputs import load_internal_model, make_env, policy_act, policy_need
 
 
@@ -77,7 +77,7 @@ def _prepare(ctx: Ctx) -> Prepared:
                             f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
     ctx.state.update(evaluate=ec, models=models, policies=policies, skipped=skipped)
     return Prepared({"evaluate": drop_at_defaults(ec.model_dump(mode="json"), ec, EVALUATE_HASHED_WHEN_SET),
-                     "env": cfg.env.model_dump(mode="json"),
+                     "env": env_identity(cfg),
                      "policy": policy, "iterations": its}, inputs)
 
 

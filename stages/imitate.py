@@ -19,7 +19,7 @@ from dishctl.configio import drop_at_defaults, override
 from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage, tensorboard_scalars
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage, tensorboard_scalars
 from stages._inputs import CHECKPOINT_FILE, load_internal_model, model_file
 
 
@@ -70,7 +70,7 @@ def _prepare(ctx: Ctx) -> Prepared:
     init = _init(ctx.cfg, ctx.iteration, ctx.opts)
     # total_samples and max_wall_s are left out of the identity: asking for more continues the same run
     config: dict[str, Any] = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
-                              "env": ctx.cfg.env.model_dump(mode="json"), "init": init}
+                              "env": env_identity(ctx.cfg), "init": init}
     m_art = ctx.found.get("planner_model")
     if m_art is not None:
         from dishctl.planning.commander import CommandPlannerSpec

@@ -17,7 +17,7 @@ from dishctl.configio import drop_at_defaults, override
 from dishctl.planning.config import NavigateConfig
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage
+from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
 from stages._inputs import load_internal_model, make_env, policy_act, policy_need
 
 
@@ -66,7 +66,7 @@ def _prepare(ctx: Ctx) -> Prepared:
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
     return Prepared({"navigate": {**drop_at_defaults(nc.model_dump(mode="json"), nc, NAVIGATE_HASHED_WHEN_SET), "map": spec.name}, "map": spec.model_dump(mode="json"),
-                     "env": ctx.cfg.env.model_dump(mode="json"), "policy": ctx.opts["policy"]},
+                     "env": env_identity(ctx.cfg), "policy": ctx.opts["policy"]},
                     ([p_art] if p_art is not None else []) + [m_art])
 
 

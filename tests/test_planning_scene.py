@@ -131,3 +131,46 @@ def test_a_running_start_begins_behind_the_start_by_the_clip_s_own_walk():
             running_start(env, None, start, 0, 0.25, 1.0, Model())
     finally:
         env.close()
+
+
+def test_a_running_start_is_shortened_to_the_room_behind_the_start():
+    """In the bug trap the start faces the mouth with the closed end 0.95 m behind: a 1 s running
+    start (~0.9 m of the clip's walk) would reset the walker against the wall. With the map it is cut
+    to the free length (body_radius from the wall) and its time with it, to whole model steps."""
+    from dishctl.planning.maps import load_map
+    from dishctl.planning.navigate import free_run_fraction, running_start
+    from dishctl.rl.playback import c_stdout_to_stderr
+    from dishctl.sim.config import EnvConfig
+    from dishctl.sim.env import HumanoidImitationEnv
+
+    trap, clutter = load_map("bugtrap"), load_map("cluttered")
+    s0 = trap.start.pose
+    assert free_run_fraction(trap, s0[:2], s0[:2] + np.array([0.9, 0.0])) == pytest.approx(0.5 / 0.9, abs=0.03)
+    assert free_run_fraction(trap, s0[:2], s0[:2] + np.array([0.4, 0.0])) == 1.0
+    assert free_run_fraction(trap, s0[:2], s0[:2] + np.array([0.0, 0.0])) == 1.0
+    c0 = clutter.start.pose
+    assert free_run_fraction(clutter, c0[:2], c0[:2] - np.array([0.9, 0.0])) == 1.0  # room behind the clutter's start
+
+    class Model:
+        dt, control = 0.1, "h"
+
+    with c_stdout_to_stderr():
+        env = HumanoidImitationEnv(EnvConfig())
+    resets = []
+    reset = env.reset
+
+    def spy(seed=None, options=None):
+        resets.append(tuple(options["planar_pose"]))
+        return reset(seed=seed, options=options)
+
+    env.reset = spy
+    try:
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), s0, 0, 0.25, 1.0, Model(), trap)
+        back = np.asarray(resets[-1])
+        assert 0.3 < back[0] <= 0.5 + 1e-6 and abs(back[1]) < 0.1  # behind the start (+X), clear of the wall at 0.95
+        assert 3 <= len(x) <= 6 and u.shape == (len(x), 1)
+        resets.clear()
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), c0, 0, 0.25, 1.0, Model(), clutter)
+        assert len(x) == 10  # nothing in the way: the full second
+    finally:
+        env.close()

@@ -112,3 +112,27 @@ def test_switch_task_keeps_the_phase_and_replaces_the_reference_on_the_character
             env.switch_task(5)
     finally:
         env.close()
+
+
+def test_sync_every_n_cycles_lets_the_lag_build_and_then_resets_it(walk):
+    """sync_every_cycles = 3: the reference is re-placed at cycles 3 and 6 only, so the gap to a
+    character slower than its clip grows over three cycles, and the root term pays for it."""
+    cfg = dict(clips=[STRAIGHT], task_h=[[0.0]], random_phase_init=False)
+    every1 = _run(EnvConfig(**cfg), walk, 240)
+    every3 = _run(EnvConfig(**cfg, sync_every_cycles=3), walk, 240)
+    assert len(every1) == len(every3) == 240  # same motion: the walk policy does not see the reference
+    starts = [k for k in range(1, 240) if every1[k][5] != every1[k - 1][5]]
+    assert len(starts) == 6
+    g1 = [every1[k][2] for k in starts]
+    g3 = [every3[k][2] for k in starts]
+    assert max(g1) < 1e-6, g1
+    assert g3[2] < 1e-6 and g3[5] < 1e-6, g3  # cycles 3 and 6
+    # between syncs the gap only grows: DeepMimic's walk policy is slower than this clip
+    assert g3[1] > g3[0] > 0.02 and g3[4] > g3[3] > 0.02, g3
+    late = slice(60, 240)
+    assert np.mean([x[0] for x in every3[late]]) < np.mean([x[0] for x in every1[late]]) - 0.01
+
+
+def test_sync_every_cycles_is_validated():
+    with pytest.raises(ValueError):
+        EnvConfig(sync_every_cycles=0)

@@ -116,7 +116,9 @@ class NavigateConfig(StrictModel):
         0.0, ge=0.0, le=5.0, description="Running start [s]: the humanoid is reset this long behind the map's start (by the straight clip's "
         "own displacement over that time, along the start heading) and walks it under pi(a|s,h) at the straight task's command, so the "
         "episode begins near the start pose in mid-gait and the first plans infer the state from a real history (as `evaluate.lead_in_s`); "
-        "the lead-in is not scored. 0 = start from the reset frame at the start pose.")
+        "the lead-in is not scored. Where the map leaves less room behind the start (the bug trap's closed end), the running start is "
+        "shortened to the free length (the whole walk keeps body_radius from every obstacle and the arena's edge) and its time with it. "
+        "0 = start from the reset frame at the start pose.")
     planner: PlannerConfig = Field(
         default_factory=lambda: PlannerConfig(temperature=100.0, u_bound=1.5),
         description="Planner settings (h bounded to the +-1.5 range the rollouts were collected with). Temperature 100: with exp(r_k) (lambda = 1) the -|p_goal - p|^2 term "

@@ -189,7 +189,7 @@ def humanoid_navigation(
     for e in range(cfg.episodes):
         seed = cfg.seed + e
         phase = float(np.random.default_rng(seed).random())
-        obs, info, history = running_start(env, policy, spec.start.pose, seed, phase, cfg.lead_in_s, model)
+        obs, info, history = running_start(env, policy, spec.start.pose, seed, phase, cfg.lead_in_s, model, spec)
         plant = HumanoidPlant(env, policy if model.control == "h" else None, obs, info, control=model.control)
         on_step = None
         if video and e == 0:
@@ -210,12 +210,37 @@ def humanoid_navigation(
     return rows, results, frames
 
 
+def free_run_fraction(spec: MapSpec, start_xy, back_xy, step: float = 0.02) -> float:
+    """The largest s in [0, 1] for which the straight walk from start_xy - s (start_xy - back_xy) to
+    start_xy keeps `spec.body_radius` from every obstacle and inside the arena's bounds by as much
+    (checked every `step` metres along it)."""
+    a = np.asarray(start_xy, dtype=np.float64)[:2]
+    d = a - np.asarray(back_xy, dtype=np.float64)[:2]
+    length = float(np.hypot(*d))
+    if length == 0.0:
+        return 1.0
+    s = np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1))
+    pts = a[None] - s[:, None] * d[None]
+    r = float(spec.body_radius)
+    ok = np.array([spec.bounds.contains(float(x), float(y), margin=r) for x, y in pts])
+    geo = spec.obstacle_set()
+    if geo.n:
+        ok &= geo.distance(torch.as_tensor(pts, dtype=torch.float32)).numpy() >= r
+    bad = np.flatnonzero(~ok)
+    if not len(bad):
+        return 1.0
+    return float(s[bad[0] - 1]) if bad[0] > 0 else 0.0
+
+
 def running_start(env, policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | None, start, seed: int, phase: float,
-                  seconds: float, model: InternalModel) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
+                  seconds: float, model: InternalModel, spec: MapSpec | None = None
+                  ) -> tuple[np.ndarray, dict, tuple[np.ndarray, np.ndarray] | None]:
     """Reset `env` for a navigation episode from planar pose `start` on the straight clip at `phase`.
     With `seconds` > 0 the reset is moved back along the start heading by the clip's own displacement
     over `seconds` and the humanoid walks that long under pi(a|s,h) at the straight task's command
-    (`dishctl.planning.evaluate.lead_in`), so it begins near `start` in mid-gait. Returns (obs, info,
+    (`dishctl.planning.evaluate.lead_in`), so it begins near `start` in mid-gait. With a map `spec`
+    whose free room behind the start is shorter (`free_run_fraction`), the distance and the time are
+    shortened by the same fraction (to whole model steps; none left = no lead-in). Returns (obs, info,
     history): history (model-step frames and the controls between them) is None without a lead-in."""
     from dishctl.planning.evaluate import lead_in
     from dishctl.planning.scene import reference_path, reset_at
@@ -226,7 +251,18 @@ def running_start(env, policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | 
     if policy is None:
         raise ValueError("navigate.lead_in_s > 0 needs the policy pi(a|s,h) to walk the running start")
     path = reference_path(env, seconds, dt=min(0.1, seconds))
-    back = np.asarray(start, dtype=np.float64).copy()
+    start = np.asarray(start, dtype=np.float64)
+    back = start.copy()
     back[:2] -= path[-1] - path[0]
+    if spec is not None:
+        frac = free_run_fraction(spec, start[:2], back[:2])
+        if frac < 1.0:
+            n_model = int(np.floor(frac * seconds / model.dt + 1e-9))
+            if n_model <= 0:
+                return obs, info, None
+            seconds = n_model * model.dt
+            path = reference_path(env, seconds, dt=min(0.1, seconds))
+            back = start.copy()
+            back[:2] -= path[-1] - path[0]
     obs, info = reset_at(env, back, seed, task=1, phase=phase)
     return lead_in(env, policy, obs, info, seconds, model.dt, record_actions=model.control == "a")

@@ -49,6 +49,14 @@ class EnvConfig(StrictModel):
         True,
         description="Re-place the reference horizontally on the character at the start of every clip cycle (DeepMimic --sync_char_root_pos, SyncKinCharNewCycle).",
     )
+    sync_every_cycles: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="Sync the reference every this many clip cycles (1 = DeepMimic's every cycle). Not the paper's "
+        "when > 1: the along-path lag a slow walker builds up within one 1.23 s cycle costs it ~0.3% of the paper's "
+        "reward, so the sync forgives pace; over N cycles the lag grows N-fold and the root term pays for it.",
+    )
     sync_root_rot: bool = Field(
         False,
         description="Also turn the reference to the character's heading at every cycle start (DeepMimic --sync_char_root_rot); forgives under-turning, off in the paper profile.",

@@ -23,7 +23,8 @@ reward). The reference needs no pybullet call (precomputed FK, kinematics.Refere
 
 Reference placement (DeepMimic's cSceneImitate): the reference is placed on the character at reset
 and, with `sync_root_pos` (DeepMimic's default), re-placed horizontally on it at the start of every
-clip cycle (`SyncKinCharNewCycle`); `sync_root_rot` also turns it to the character's heading. Without
+clip cycle (`SyncKinCharNewCycle`; `sync_every_cycles` > 1: every that many cycles, not DeepMimic's);
+`sync_root_rot` also turns it to the character's heading. Without
 the sync a character lagging a turning reference drifts away from it and the world-frame root and COM
 terms go to ~0 for good. `root_rot_fail_deg` (DeepMimic `CheckRootRotFail`, 90 deg) ends the episode
 as a fall when the root rotation differs from the reference's by more than that angle, so an
@@ -299,7 +300,7 @@ class HumanoidImitationEnv(gym.Env):
         self._k += 1
         if self.config.sync_root_pos or self.config.sync_root_rot:
             c_now = self._cycle_of(self.clip_time)
-            if c_now != self._cycle:
+            if c_now - self._cycle >= self.config.sync_every_cycles:
                 self._cycle = c_now
                 self._sync_reference(self.config.sync_root_pos, self.config.sync_root_rot)
         fell, collision = self._contacts()

@@ -12,7 +12,10 @@ own command w^T t, random phases from --seed) on each task's clip it prints, ove
 * period: the time between two touch-downs of the same foot (a gait cycle; the clips' is 1.233 s);
 * stride: the horizontal distance between two touch-downs of the same foot;
 * stance slip: the median horizontal speed of a foot while it touches the ground (0 = no slip);
-* survival: seconds until the episode's end (a fall, or --seconds).
+* survival: seconds until the episode's end (a fall, or --seconds);
+* reward and root term: the imitation reward per step and its root term (env.reward_terms) under the
+  checkpoint's env, or with `--sync-every N` the reference re-placed every N cycles
+  (`env.sync_every_cycles`): what a slower walker's lag costs it in the reward.
 
 `--deepmimic` (default on) adds DeepMimic's own walk policy (pybullet's shipped humanoid3d_walk,
 which ignores h) on its own clip `humanoid3d_walk.txt`: the pace a policy trained to convergence
@@ -47,7 +50,7 @@ def gait(env, act, task: int, episodes: int, seconds: float, seed: int) -> dict[
     """Speed, gait period, stride, stance slip and survival of `act` on task `task` (see module doc)."""
     import pybullet as pb
 
-    speeds, periods, strides, slips, survival = [], [], [], [], []
+    speeds, periods, strides, slips, survival, rewards, roots = [], [], [], [], [], [], []
     rng = np.random.default_rng(seed)
     for e in range(episodes):
         obs, info = env.reset(seed=seed + e, options={"task": task, "phase": float(rng.random())})
@@ -59,7 +62,9 @@ def gait(env, act, task: int, episodes: int, seconds: float, seed: int) -> dict[
         n = int(round(seconds / env.dt))
         k = 0
         for k in range(n):
-            obs, _, term, _, info = env.step(act(obs, h))
+            obs, rew, term, _, info = env.step(act(obs, h))
+            rewards.append(float(rew))
+            roots.append(float(info["reward_terms"]["root"]))
             root.append(pb.getBasePositionAndOrientation(hum, physicsClientId=c)[0])
             for f in FEET:
                 st = pb.getLinkState(hum, f, computeLinkVelocity=1, physicsClientId=c)
@@ -81,7 +86,8 @@ def gait(env, act, task: int, episodes: int, seconds: float, seed: int) -> dict[
                 strides += list(np.hypot(np.diff(d[:, 1]), np.diff(d[:, 2])))
     return {"speed": float(np.mean(speeds)), "period_s": float(np.median(periods)) if periods else float("nan"),
             "stride_m": float(np.median(strides)) if strides else float("nan"),
-            "stance_slip": float(np.median(slips)) if slips else float("nan"), "survival_s": float(np.mean(survival))}
+            "stance_slip": float(np.median(slips)) if slips else float("nan"), "survival_s": float(np.mean(survival)),
+            "reward": float(np.mean(rewards)), "root_term": float(np.mean(roots))}
 
 
 def main() -> None:
@@ -91,6 +97,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--deepmimic", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--sync-every", type=int, default=None, help="env.sync_every_cycles for every policy (default: the checkpoint's)")
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -113,9 +120,12 @@ def main() -> None:
         runs.append(("deepmimic:humanoid3d_walk", EnvConfig(clips=["humanoid3d_walk.txt"], task_h=[[0.0]]),
                      lambda s, h: dm.act(s), range(1)))
     print(f"{'policy':<46} {'clip':<26} {'clip m/s':>8} {'clip m/cycle':>12} {'speed':>6} {'/clip':>6} "
-          f"{'period':>6} {'stride':>6} {'/clip':>6} {'slip':>6} {'surv s':>6}")
+          f"{'period':>6} {'stride':>6} {'/clip':>6} {'slip':>6} {'surv s':>6} {'reward':>6} {'root':>6}")
     for name, cfg, act, tasks in runs:
-        env = HumanoidImitationEnv(cfg.model_copy(update={"episode_seconds": max(cfg.episode_seconds, args.seconds + 1)}))
+        upd = {"episode_seconds": max(cfg.episode_seconds, args.seconds + 1)}
+        if args.sync_every is not None:
+            upd["sync_every_cycles"] = args.sync_every
+        env = HumanoidImitationEnv(EnvConfig(**{**cfg.model_dump(), **upd}))
         try:
             for t in tasks:
                 clip = cfg.clips[t]
@@ -126,7 +136,7 @@ def main() -> None:
                 rows.append(row)
                 print(f"{name[-46:]:<46} {clip[-26:]:<26} {cp['speed']:8.3f} {cp['disp_m']:12.3f} {g['speed']:6.3f} "
                       f"{row['speed_ratio']:6.3f} {g['period_s']:6.3f} {g['stride_m']:6.3f} {row['stride_ratio']:6.3f} "
-                      f"{g['stance_slip']:6.3f} {g['survival_s']:6.2f}", flush=True)
+                      f"{g['stance_slip']:6.3f} {g['survival_s']:6.2f} {g['reward']:6.3f} {g['root_term']:6.3f}", flush=True)
         finally:
             env.close()
     if args.json:

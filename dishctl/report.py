@@ -320,7 +320,8 @@ class Report:
         lines += ["", "Success = goal reached with no fall (collisions counted separately). Goal distance: the "
                   "reward's -|p_goal - p|^2 (the paper's), or the option `navigate.goal_distance: geodesic` (the squared "
                   "length of the shortest route round the obstacles at the given extra clearance; not the paper's); a running start "
-                  "(`navigate.lead_in_s`) walks the humanoid in from behind the start first. Paper: the "
+                  "(`navigate.lead_in_s`) walks the humanoid in from behind the start first, over at most that long: where the map leaves "
+                  "less room behind the start (the bug trap's closed end), it is shortened to the free length. Paper: the "
                   "bug trap and the cluttered map are solved by DISH (Fig. 'planning'), no rates given.", ""]
         return lines + figs + [""]
 

@@ -19,7 +19,19 @@ from dishctl.configio import drop_at_defaults, override
 from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
-from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage, tensorboard_scalars
+from stages._common import (
+    Ctx,
+    Need,
+    Option,
+    Opts,
+    Prepared,
+    Stage,
+    StageResult,
+    env_identity,
+    no_progress,
+    run_stage,
+    tensorboard_scalars,
+)
 from stages._inputs import CHECKPOINT_FILE, load_internal_model, model_file
 
 

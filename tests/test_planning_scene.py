@@ -95,16 +95,17 @@ def test_place_reference_puts_the_clip_on_the_walker_pose():
         env.close()
 
 
-def test_a_running_start_begins_behind_the_start_by_the_clip_s_own_walk():
-    """navigate.lead_in_s: the reset moves back along the start heading by the straight clip's
-    displacement over the lead-in, which is then walked (10 model steps of history for 1 s)."""
-    from dishctl.planning.navigate import running_start
+class _LeadModel:
+    """The two attributes of an internal model that a running start reads."""
+
+    dt, control = 0.1, "h"
+
+
+def _env_recording_resets():
+    """A humanoid env whose reset records each planar_pose it is given: (env, list of poses)."""
     from dishctl.rl.playback import c_stdout_to_stderr
     from dishctl.sim.config import EnvConfig
     from dishctl.sim.env import HumanoidImitationEnv
-
-    class Model:
-        dt, control = 0.1, "h"
 
     with c_stdout_to_stderr():
         env = HumanoidImitationEnv(EnvConfig())
@@ -116,19 +117,28 @@ def test_a_running_start_begins_behind_the_start_by_the_clip_s_own_walk():
         return reset(seed=seed, options=options)
 
     env.reset = spy
+    return env, resets
+
+
+def test_a_running_start_begins_behind_the_start_by_the_clip_s_own_walk():
+    """navigate.lead_in_s: the reset moves back along the start heading by the straight clip's
+    displacement over the lead-in, which is then walked (10 model steps of history for 1 s)."""
+    from dishctl.planning.navigate import running_start
+
+    env, resets = _env_recording_resets()
     try:
         start = (2.0, 1.0, np.pi)  # facing -X
-        obs, info, history = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 0.0, Model())
+        obs, info, history = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 0.0, _LeadModel())
         assert history is None and resets == [start]
         resets.clear()
-        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 1.0, Model())
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), start, 0, 0.25, 1.0, _LeadModel())
         assert len(resets) == 2 and resets[0] == start
         back = np.asarray(resets[1])
         d = np.asarray(start[:2]) - back[:2]  # the clip's walk over 1 s, along the start heading (-X)
         assert back[2] == start[2] and 0.6 < -d[0] < 1.0 and abs(d[1]) < 0.15
         assert x.shape == (10, len(info["features"])) and u.shape == (10, 1) and np.all(u == 0.0)
         with pytest.raises(ValueError, match="lead_in_s"):
-            running_start(env, None, start, 0, 0.25, 1.0, Model())
+            running_start(env, None, start, 0, 0.25, 1.0, _LeadModel())
     finally:
         env.close()
 
@@ -139,9 +149,6 @@ def test_a_running_start_is_shortened_to_the_room_behind_the_start():
     to the free length (body_radius from the wall) and its time with it, to whole model steps."""
     from dishctl.planning.maps import load_map
     from dishctl.planning.navigate import free_run_fraction, running_start
-    from dishctl.rl.playback import c_stdout_to_stderr
-    from dishctl.sim.config import EnvConfig
-    from dishctl.sim.env import HumanoidImitationEnv
 
     trap, clutter = load_map("bugtrap"), load_map("cluttered")
     s0 = trap.start.pose
@@ -151,26 +158,14 @@ def test_a_running_start_is_shortened_to_the_room_behind_the_start():
     c0 = clutter.start.pose
     assert free_run_fraction(clutter, c0[:2], c0[:2] - np.array([0.9, 0.0])) == 1.0  # room behind the clutter's start
 
-    class Model:
-        dt, control = 0.1, "h"
-
-    with c_stdout_to_stderr():
-        env = HumanoidImitationEnv(EnvConfig())
-    resets = []
-    reset = env.reset
-
-    def spy(seed=None, options=None):
-        resets.append(tuple(options["planar_pose"]))
-        return reset(seed=seed, options=options)
-
-    env.reset = spy
+    env, resets = _env_recording_resets()
     try:
-        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), s0, 0, 0.25, 1.0, Model(), trap)
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), s0, 0, 0.25, 1.0, _LeadModel(), trap)
         back = np.asarray(resets[-1])
         assert 0.3 < back[0] <= 0.5 + 1e-6 and abs(back[1]) < 0.1  # behind the start (+X), clear of the wall at 0.95
         assert 3 <= len(x) <= 6 and u.shape == (len(x), 1)
         resets.clear()
-        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), c0, 0, 0.25, 1.0, Model(), clutter)
+        obs, info, (x, u) = running_start(env, lambda o, h: np.zeros(36), c0, 0, 0.25, 1.0, _LeadModel(), clutter)
         assert len(x) == 10  # nothing in the way: the full second
     finally:
         env.close()

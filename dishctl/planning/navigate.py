@@ -222,10 +222,11 @@ def free_run_fraction(spec: MapSpec, start_xy, back_xy, step: float = 0.02) -> f
     s = np.linspace(0.0, 1.0, max(2, int(np.ceil(length / step)) + 1))
     pts = a[None] - s[:, None] * d[None]
     r = float(spec.body_radius)
-    ok = np.array([spec.bounds.contains(float(x), float(y), margin=r) for x, y in pts])
+    p = torch.as_tensor(pts, dtype=torch.float32)
+    ok = spec.bounds2d().inside_distance(p).numpy() >= r
     geo = spec.obstacle_set()
     if geo.n:
-        ok &= geo.distance(torch.as_tensor(pts, dtype=torch.float32)).numpy() >= r
+        ok &= geo.distance(p).numpy() >= r
     bad = np.flatnonzero(~ok)
     if not len(bad):
         return 1.0
@@ -250,19 +251,19 @@ def running_start(env, policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | 
         return obs, info, None
     if policy is None:
         raise ValueError("navigate.lead_in_s > 0 needs the policy pi(a|s,h) to walk the running start")
-    path = reference_path(env, seconds, dt=min(0.1, seconds))
     start = np.asarray(start, dtype=np.float64)
-    back = start.copy()
-    back[:2] -= path[-1] - path[0]
-    if spec is not None:
-        frac = free_run_fraction(spec, start[:2], back[:2])
-        if frac < 1.0:
-            n_model = int(np.floor(frac * seconds / model.dt + 1e-9))
-            if n_model <= 0:
-                return obs, info, None
-            seconds = n_model * model.dt
-            path = reference_path(env, seconds, dt=min(0.1, seconds))
-            back = start.copy()
-            back[:2] -= path[-1] - path[0]
+
+    def behind(t: float) -> np.ndarray:  # the start moved back by the clip's own walk over t seconds
+        path = reference_path(env, t, dt=min(0.1, t))
+        return np.concatenate([start[:2] - (path[-1] - path[0]), start[2:]])
+
+    back = behind(seconds)
+    frac = 1.0 if spec is None else free_run_fraction(spec, start[:2], back[:2])
+    if frac < 1.0:
+        n_model = int(np.floor(frac * seconds / model.dt + 1e-9))
+        if n_model <= 0:
+            return obs, info, None
+        seconds = n_model * model.dt
+        back = behind(seconds)
     obs, info = reset_at(env, back, seed, task=1, phase=phase)
     return lead_in(env, policy, obs, info, seconds, model.dt, record_actions=model.control == "a")

@@ -68,8 +68,9 @@ def error_by_command(model, episodes, K=10, S=50, n=32, hop=10, seed=0):
     for ep in episodes:
         for t0 in range(K - 1, len(ep) - S - 1, hop):
             rm = open_loop_root_motion(model, ep, t0, K, S, n, gen)
-            pose = root_path(rm, model.dt, np.repeat(ep.pose[t0][None], n, 0))
-            rec = (ep.x[t0:t0 + S][:, idx] * sign).astype(np.float64)
+            pose = root_path(rm, model.dt, np.repeat(ep.pose[t0][None], n, 0), after_step=model.meta.step_motion)
+            r0 = t0 + 1 if model.meta.step_motion else t0
+            rec = (ep.x[r0:r0 + S][:, idx] * sign).astype(np.float64)
             err = float(np.linalg.norm(pose[S, :, :2].mean(0) - ep.pose[t0 + S, :2]))
             rows.append((float(ep.h[t0:t0 + S].mean()), err, float(np.degrees(rm[:, :, 2].mean())),
                          float(np.degrees(rec[:, 2].mean()))))

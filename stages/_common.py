@@ -326,7 +326,7 @@ def get_stage(name: str) -> Stage:
 
 #: env settings added after the shipped artifacts were made: hashed only when set off these values
 #: (the behaviour before they existed), so every shipped artifact keeps its identity
-ENV_HASHED_WHEN_SET: dict[str, Any] = {"sync_every_cycles": 1}
+ENV_HASHED_WHEN_SET: dict[str, Any] = {"sync_every_cycles": 1, "root_motion_steps": 3}
 
 
 def env_identity(cfg: RunConfig) -> dict[str, Any]:

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from dishctl.config import RunConfig
-from dishctl.errors import ArtifactError
+from dishctl.errors import ArtifactError, ConfigError
 from dishctl.registry import parse_policy
 from dishctl.store import Artifact, ArtifactKey
 from stages._common import Need
@@ -55,6 +55,21 @@ def load_internal_model(art: Artifact, kind: str, device: str) -> Any:
     if art.stage != "fit-latent":
         raise ArtifactError(f"artifact {art.id} is a {art.stage!r} artifact, expected 'fit-latent'")
     return load_model(model_file(art), expect_kind=kind).to(device).eval()
+
+
+def check_model_features(cfg: RunConfig, model: Any, what: str) -> Any:
+    """The env must report the features `model` reads (ConfigError naming the setting otherwise);
+    returns the model."""
+    from dishctl.sim.features import is_step_motion
+
+    fs, env = model.meta.feature_set, cfg.env
+    if fs != env.features:
+        raise ConfigError(f"{what} reads feature set {fs!r} but env.features is {env.features!r}: pass --set env.features={fs}")
+    steps = int(round(float(model.dt) * env.control_hz))
+    if is_step_motion(fs) and steps != env.root_motion_steps:
+        raise ConfigError(f"{what} steps every {float(model.dt):g} s ({steps} control steps) but env.root_motion_steps is "
+                          f"{env.root_motion_steps}: pass --set env.root_motion_steps={steps}")
+    return model
 
 
 def make_env(cfg: RunConfig, seconds: float) -> Any:

@@ -19,7 +19,7 @@ from dishctl.configio import drop_at_defaults, override
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
-from stages._inputs import load_internal_model, make_env, policy_act, policy_need
+from stages._inputs import check_model_features, load_internal_model, make_env, policy_act, policy_need
 
 
 def _iterations(cfg: RunConfig, iteration: int) -> list[int]:
@@ -68,7 +68,8 @@ def _prepare(ctx: Ctx) -> Prepared:
             if art is None:
                 skipped[row_label(kind, it)] = f"no artifact {ArtifactKey(cfg.run, it, 'fit-latent', kind).id}"
                 continue
-            models[(kind, it)], policies[(kind, it)] = load_internal_model(art, kind, ctx.device), act
+            model = check_model_features(cfg, load_internal_model(art, kind, ctx.device), f"{art.id}")
+            models[(kind, it)], policies[(kind, it)] = model, act
             found.append(art)
         if found:
             inputs += ([p_art] if p_art is not None else []) + found

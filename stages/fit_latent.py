@@ -55,7 +55,8 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 # Fields added after the shipped reference fits were made, with the defaults those fits behaved as:
 # hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
 _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
-                    "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0}
+                    "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0,
+                    "warm_start_features": False}
 
 
 def _hashed_config(fc: Any) -> dict[str, Any]:

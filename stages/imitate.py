@@ -32,7 +32,7 @@ from stages._common import (
     run_stage,
     tensorboard_scalars,
 )
-from stages._inputs import CHECKPOINT_FILE, load_internal_model, model_file
+from stages._inputs import CHECKPOINT_FILE, check_model_features, load_internal_model, model_file
 
 
 def _tb_groups() -> list[tuple[str, tuple[str, ...]]]:
@@ -88,7 +88,8 @@ def _prepare(ctx: Ctx) -> Prepared:
         from dishctl.planning.commander import CommandPlannerSpec
 
         cp = ctx.cfg.command_planner
-        load_internal_model(m_art, cp.model, "cpu")  # a wrong or corrupt model fails here, not in a worker
+        # a wrong or corrupt model, or one reading other features than the env gives, fails here, not in a worker
+        check_model_features(ctx.cfg, load_internal_model(m_art, cp.model, "cpu"), m_art.id)
         ctx.state["planner"] = CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id)
         config["command_planner"] = drop_at_defaults(cp.model_dump(mode="json"), cp, COMMAND_PLANNER_HASHED_WHEN_SET)
     return Prepared(config, [a for a in ctx.found.values() if a is not None])

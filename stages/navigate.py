@@ -18,7 +18,7 @@ from dishctl.planning.config import NavigateConfig
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
-from stages._inputs import load_internal_model, make_env, policy_act, policy_need
+from stages._inputs import check_model_features, load_internal_model, make_env, policy_act, policy_need
 
 
 def _navigate_config(cfg: RunConfig, opts: Opts, seed: int | None = None, device: str | None = None) -> NavigateConfig:
@@ -62,7 +62,7 @@ def _prepare(ctx: Ctx) -> Prepared:
     p_art = ctx.found.get(f"policy@{ctx.iteration}")
     m_art = ctx.input("model")
     ctx.state.update(navigate=nc, map=spec, act=policy_act(ctx.opts["policy"], p_art),
-                     model=load_internal_model(m_art, nc.model, ctx.device))
+                     model=check_model_features(ctx.cfg, load_internal_model(m_art, nc.model, ctx.device), m_art.id))
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
     return Prepared({"navigate": {**drop_at_defaults(nc.model_dump(mode="json"), nc, NAVIGATE_HASHED_WHEN_SET), "map": spec.name}, "map": spec.model_dump(mode="json"),

@@ -117,3 +117,15 @@ def test_navigate_stage_end_to_end(tmp_path):
     ep = json.loads((art.path / "metrics.json").read_text())["episodes"][0]
     assert ep["n_plans"] == 4 and not ep["success"] and ep["path_length"] > 0.3  # walked for 1 s
     assert art.metrics["episodes"] == 1
+
+
+def test_a_model_reading_other_features_than_the_env_reports_is_rejected_before_simulation(tmp_path, no_sim):
+    store = ArtifactStore(tmp_path / "a")
+    step_meta = ModelMeta("vel90_step", 90, root_motion_index("vel90_step").tolist(), root_motion_sign("vel90_step").tolist())
+    put_model(store, DishModel(APIAEConfig(), step_meta, seed=0), "dish")
+    for run in (lambda c: navigate_stage.run(c, store, map_name="bugtrap", policy=POLICY),
+                lambda c: evaluate_stage.run(c, store, policy=POLICY)):
+        with pytest.raises(ConfigError, match="reads feature set 'vel90_step' but env.features is 'vel90'"):
+            run(config(tmp_path))
+        with pytest.raises(ConfigError, match="env.root_motion_steps is 2: pass --set env.root_motion_steps=3"):
+            run(config(tmp_path, env={"features": "vel90_step", "root_motion_steps": 2}))

@@ -100,6 +100,10 @@ class FitLatentConfig(StrictModel):
     warm_start: bool = Field(
         True, description="At iteration l >= 2, start from the iteration l-1 model of the same kind (its weights "
         "and feature normalisation) instead of a fresh initialisation; no effect at l = 1.")
+    warm_start_features: bool = Field(
+        False, description="Let a warm start cross to another feature set of the same size (e.g. 'vel90' -> "
+        "'vel90_step', which differ in the three root-motion columns): the weights are kept, the feature set and "
+        "the feature normalisation are the new data's.")
     num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
                              "shards computed in parallel, one torch intra-op thread each.")
     shard_workers: Literal["processes", "threads"] = Field(

@@ -52,6 +52,14 @@ class ModelMeta:
     n_a: int = 36
     n_h: int = 1
 
+    @property
+    def step_motion(self) -> bool:
+        """Whether the root-motion columns are means over the step that ends at their frame
+        (`dishctl.sim.features.STEP_MOTION_SETS`), to be integrated after the step."""
+        from dishctl.sim.features import is_step_motion
+
+        return is_step_motion(self.feature_set)
+
     def __post_init__(self) -> None:
         self.root_motion_index = [int(i) for i in self.root_motion_index]
         self.root_motion_sign = [float(s) for s in self.root_motion_sign]

@@ -317,18 +317,22 @@ def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel 
         model = make_model(cfg, train.meta)
         model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
         return model
-    if model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x:
+    cross = cfg.warm_start_features and model.meta.feature_set != train.meta.feature_set and model.n_x == train.meta.n_x
+    if not cross and (model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x):
         raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
-                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
+                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})"
+                        + ("; fit_latent.warm_start_features=true crosses between sets of one size" if model.n_x == train.meta.n_x else ""))
     if model.kind != cfg.model:
         raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
     # The weights are the start; the hyper-parameters (e.g. apiae.noise_dt, K) are this fit's config.
-    fresh = make_model(cfg, model.meta)
+    fresh = make_model(cfg, train.meta if cross else model.meta)
     try:
         fresh.load_state_dict(model.state_dict())
     except RuntimeError as e:
         raise DataError(f"warm start: the model's architecture differs from this fit's config "
                         f"({str(e).splitlines()[0]})") from None
+    if cross:  # the new features' meaning and scale: the data's normalisation (the weights are the start)
+        fresh.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
     return fresh
 
 
@@ -426,19 +430,32 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
 
 
 # ----------------------------------------------------------------------------- rollouts & plots
-def root_path(root_motion: np.ndarray, dt: float, pose0: np.ndarray | None = None) -> np.ndarray:
-    """Integrate the planar root pose from root motion (T, N, 3) = (v_fwd, v_left, yaw_rate):
-    yaw += yaw_rate dt; (X, Y) += R(yaw) (v_fwd, v_left) dt. Returns (T+1, N, 3) (X, Y, yaw)."""
+def root_path(root_motion: np.ndarray, dt: float, pose0: np.ndarray | None = None, after_step: bool = False) -> np.ndarray:
+    """Integrate the planar root pose from root motion (T, N, 3) = (v_fwd, v_left, yaw_rate), row k
+    for step k -> k+1. Default (instantaneous root motion at frame k): (X, Y) += R(yaw) (v_fwd, v_left)
+    dt, then yaw += yaw_rate dt. `after_step` (the step-mean root motion of the '*_step' feature sets,
+    row k read at frame k+1): yaw += yaw_rate dt first, then (X, Y) += R(yaw) (v_fwd, v_left) dt, the
+    particle planner's order, exact for `dishctl.sim.features.step_root_motion`. Returns (T+1, N, 3)
+    (X, Y, yaw)."""
     T, N, _ = root_motion.shape
     pose = np.zeros((T + 1, N, 3)) if pose0 is None else np.repeat(np.asarray(pose0, float)[None], T + 1, 0)
     for k in range(T):
         X, Y, yaw = pose[k, :, 0], pose[k, :, 1], pose[k, :, 2]
         v, vl, w = root_motion[k, :, 0], root_motion[k, :, 1], root_motion[k, :, 2]
-        c, s = np.cos(yaw), np.sin(yaw)
+        yaw_next = yaw + w * dt
+        rot = yaw_next if after_step else yaw
+        c, s = np.cos(rot), np.sin(rot)
         pose[k + 1, :, 0] = X + (c * v - s * vl) * dt
         pose[k + 1, :, 1] = Y + (s * v + c * vl) * dt
-        pose[k + 1, :, 2] = yaw + w * dt
+        pose[k + 1, :, 2] = yaw_next
     return pose
+
+
+def decoded_root_path(root_motion: np.ndarray, dt: float, step_motion: bool, pose0: np.ndarray | None = None) -> np.ndarray:
+    """`root_path` of the root motion decoded at frames 0..T (T+1, N, 3): frames 0..T-1 for the
+    instantaneous feature sets, frames 1..T (each the mean over the step that ends there) for the
+    step sets. Returns (T+1, N, 3)."""
+    return root_path(root_motion[1:] if step_motion else root_motion[:-1], dt, pose0, after_step=step_motion)
 
 
 @torch.no_grad()
@@ -514,7 +531,7 @@ def plot_rollouts(model: InternalModel, held: WindowSet, path: str | Path, h_val
             states = open_loop(model, held.x[i], u, 1, gen, h_hist=h_hist)  # (S+1, 1, n_state)
             with torch.no_grad():
                 rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
-            pose = root_path(rm[:-1], model.dt)
+            pose = decoded_root_path(rm, model.dt, model.meta.step_motion)
             finals.append(pose[-1, 0, 2])
             colour = cmap((hv - hmin) / (hmax - hmin + 1e-9)) if model.control == "h" else None
             ax.plot(pose[:, 0, 0], pose[:, 0, 1], color=colour, lw=1)

@@ -34,6 +34,13 @@ class EnvConfig(StrictModel):
     )
     episode_seconds: float = Field(20.0, gt=0, le=3600, description="Episode length before truncation [s] (DeepMimic: 20; at most an hour).")
     features: str = Field("vel90", description="Feature set x = f(s) reported in info['features'] (dishctl.sim.features).")
+    root_motion_steps: int = Field(
+        3,
+        ge=1,
+        le=300,
+        description="Control steps the step-mean root motion of the '*_step' feature sets spans (one model step: "
+        "model_dt * control_hz, 3 at 0.1 s and 30 Hz); unused by the other feature sets.",
+    )
     random_phase_init: bool = Field(True, description="Reference state initialisation at a uniformly random clip phase.")
     early_termination: bool = Field(True, description="End the episode when a body other than the feet touches the ground.")
     reward: Literal["dish", "deepmimic"] = Field(

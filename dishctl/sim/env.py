@@ -43,6 +43,7 @@ root-rotation failure), 'root_rot_fail', 'root_rot_err' (rad), 'collision'.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import math
 from typing import Any
@@ -56,7 +57,7 @@ from dishctl.sim import layout
 from dishctl.sim._quat import quat_from_axis_angle
 from dishctl.sim.clips import CycleTransform
 from dishctl.sim.config import EnvConfig
-from dishctl.sim.features import FEATURE_SETS
+from dishctl.sim.features import FEATURE_SETS, is_step_motion, root_motion_index, root_motion_sign, step_root_motion
 from dishctl.sim.kinematics import (
     ReferenceMotion,
     ee_relative,
@@ -105,6 +106,12 @@ class HumanoidImitationEnv(gym.Env):
         fi = self._feature_idx  # every feature set is a contiguous range: a slice copy is cheaper
         contiguous = len(fi) > 0 and np.array_equal(fi, np.arange(fi[0], fi[0] + len(fi)))
         self._feature_slice = slice(int(fi[0]), int(fi[0]) + len(fi)) if contiguous else None
+        # '*_step' feature sets: the root-motion columns are the mean over the last model step, from
+        # the planar poses of the last root_motion_steps + 1 control steps (features.step_root_motion)
+        self._step_rm = None
+        if is_step_motion(config.features):
+            self._step_rm = (root_motion_index(config.features), root_motion_sign(config.features))
+        self._poses: collections.deque = collections.deque(maxlen=config.root_motion_steps + 1)
 
         self.client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         c = self.client
@@ -280,6 +287,7 @@ class HumanoidImitationEnv(gym.Env):
         self._cycle = self._cycle_of(self._t0)
         fr = ref.frame(self._t0, self._placement)
         set_pose(self.client, self.humanoid, fr.root_pos, fr.root_orn, fr.joints, fr.root_vel, fr.root_ang_vel, fr.joint_vel)
+        self._poses.clear()
         obs, info = self._observe(fell=False, collision=False)
         return obs, info
 
@@ -428,18 +436,24 @@ class HumanoidImitationEnv(gym.Env):
         obs = s.astype(np.float32)
         fs = self._feature_slice
         lx, _, lz = ls[layout.ROOT_LINK][0]  # root link COM: features.planar_pose(L[ROOT_LINK, 0:3], orn)
+        pose = np.array([lx, -lz, h])
+        self._poses.append(pose)
         info = {
             "task": self.task,
             "h": self.h.copy(),
             "time": self.time,
             "phase": phase,
             "features": obs[self._feature_idx] if fs is None else obs[fs].copy(),
-            "planar_pose": np.array([lx, -lz, h]),
+            "planar_pose": pose,
             "reward_terms": terms,
             "fell": fell,
             "root_rot_fail": rot_fail,
             "root_rot_err": rot_err,
             "collision": collision,
         }
+        if self._step_rm is not None and len(self._poses) == self._poses.maxlen:
+            # until a whole model step has passed since the reset, the instantaneous values stay
+            idx, sign = self._step_rm
+            info["features"][idx] = step_root_motion(self._poses[0], pose, self.dt * (self._poses.maxlen - 1)) * sign
         self._last = {"reward": float(r)}
         return obs, info

@@ -78,6 +78,8 @@ def run(variant: str, map_name: str, iteration: int, episodes: int, seed: int, c
         model = load_model(model_path).eval()
     else:
         model = load_internal_model(store.get(f"reference/iter-{iteration}/fit-latent-{nc.model}"), nc.model, "cpu")
+    # the env reports the features the model reads (e.g. a 'vel90_step' model's step-mean root motion)
+    cfg = override(cfg, {"env.features": model.meta.feature_set})
     env = make_env(cfg, spec.time_limit)
     t0 = time.perf_counter()
     try:

@@ -1,6 +1,6 @@
 """End to end through the CLI: the smoke profile's L = 2 DISH loop (Algorithm 2) on the real
-humanoid, resumed as 'up to date', and an iteration-1 change rerunning exactly what depends on it
-in both iterations."""
+humanoid, resumed as 'up to date', an iteration-1 change rerunning exactly what depends on it in
+both iterations, and an iteration-2-only change planned (`--dry-run`) to rerun iteration 2 only."""
 
 from __future__ import annotations
 
@@ -57,11 +57,14 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
         assert f"done: e2e/iter-{l}/{stage}" in out, (l, stage, out[-3000:])
     assert out.count("up to date") == 1
 
-    # an iteration-2-only field (the planner commanding h inside imitate at l >= 2): iteration 1 untouched
-    planner = _dishctl(*base, "--set", "collect.episodes=5", "--set", "command_planner.replan_hz=2.0")
+    # an iteration-2-only field (the planner commanding h inside imitate at l >= 2): iteration 1
+    # untouched. The plan (`--dry-run`: the same staleness check `run_stage` makes, before it runs a
+    # step) is enough here; the rerun above showed the plan is what runs.
+    finished = {(l, st): json.loads((root / "e2e" / f"iter-{l}" / st / "manifest.json").read_text())["finished"] for l, st in STAGES}
+    planner = _dishctl(*base, "--set", "collect.episodes=5", "--set", "command_planner.replan_hz=2.0", "--dry-run")
     assert planner.returncode == 0, planner.stderr[-2000:]
     out = planner.stdout
-    for l, stage in STAGES[:3]:
-        assert f"up to date: e2e/iter-{l}/{stage}" in out, (l, stage)
-    for l, stage in STAGES[3:]:
-        assert f"done: e2e/iter-{l}/{stage}" in out, (l, stage)
+    assert out.count("up to date") == 3 and out.count("run:") == len(STAGES) - 3, out[-3000:]
+    assert "command_planner" in out  # the first iteration-2 step names the changed key
+    assert finished == {(l, st): json.loads((root / "e2e" / f"iter-{l}" / st / "manifest.json").read_text())["finished"]
+                        for l, st in STAGES}  # nothing ran

@@ -36,7 +36,8 @@ reset(seed, options) options (all optional):
     'task': int task id t (default: uniform over tasks), 'h': command (n_h,) (default task_h[t]),
     'phase': start phase in [0, 1) of the clip (default: uniform if random_phase_init else 0),
     'planar_pose': (X, Y, yaw) where to put the root at reset; the reference is moved with it.
-info: 'task', 'h', 'time' (s since reset), 'phase', 'features' (n_x,) float32, 'planar_pose' (3,)
+info: 'task', 'h', 'time' (s since reset), 'phase', 'features' (n_x,) float32 (for the '*_step' sets
+with the root motion over the last `root_motion_steps` control steps), 'planar_pose' (3,)
 (X, Y, yaw) of the root link, 'reward_terms' {root, pose, vel, ee, com}, 'fell' (ground contact or
 root-rotation failure), 'root_rot_fail', 'root_rot_err' (rad), 'collision'.
 """
@@ -437,7 +438,7 @@ class HumanoidImitationEnv(gym.Env):
         fs = self._feature_slice
         lx, _, lz = ls[layout.ROOT_LINK][0]  # root link COM: features.planar_pose(L[ROOT_LINK, 0:3], orn)
         pose = np.array([lx, -lz, h])
-        self._poses.append(pose)
+        self._poses.append((lx, -lz, h))  # immutable: info's array may be changed by its reader
         info = {
             "task": self.task,
             "h": self.h.copy(),

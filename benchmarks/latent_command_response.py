@@ -31,7 +31,7 @@ import torch
 
 from dishctl.latent.quality import open_loop_root_error, open_loop_root_motion
 from dishctl.latent.rollouts import read_episodes, read_windows
-from dishctl.latent.train import root_path
+from dishctl.latent.train import root_path, step_rows
 from dishctl.store import ArtifactStore
 from stages._inputs import load_internal_model
 
@@ -67,10 +67,9 @@ def error_by_command(model, episodes, K=10, S=50, n=32, hop=10, seed=0):
     rows = []
     for ep in episodes:
         for t0 in range(K - 1, len(ep) - S - 1, hop):
-            rm = open_loop_root_motion(model, ep, t0, K, S, n, gen)
+            rm = step_rows(open_loop_root_motion(model, ep, t0, K, S, n, gen), model.meta.step_motion)  # (S, n, 3)
             pose = root_path(rm, model.dt, np.repeat(ep.pose[t0][None], n, 0), after_step=model.meta.step_motion)
-            r0 = t0 + 1 if model.meta.step_motion else t0
-            rec = (ep.x[r0:r0 + S][:, idx] * sign).astype(np.float64)
+            rec = step_rows(ep.x[t0:t0 + S + 1][:, idx] * sign, model.meta.step_motion).astype(np.float64)
             err = float(np.linalg.norm(pose[S, :, :2].mean(0) - ep.pose[t0 + S, :2]))
             rows.append((float(ep.h[t0:t0 + S].mean()), err, float(np.degrees(rm[:, :, 2].mean())),
                          float(np.degrees(rec[:, 2].mean()))))

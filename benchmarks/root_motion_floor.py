@@ -27,20 +27,22 @@ import argparse
 import h5py
 import numpy as np
 
+from dishctl.latent.train import root_path
 from dishctl.sim.features import step_root_motion
 
 
-def integrate(rm: np.ndarray, dt: float, pose0: np.ndarray, after: bool, yaw: np.ndarray | None = None) -> np.ndarray:
-    """(S, 3) root motion -> (S, 3) poses after each step; `yaw` (S,) replaces the integrated heading."""
-    xy, h, out = pose0[:2].astype(float).copy(), float(pose0[2]), []
-    for k in range(len(rm)):
-        v, vl, w = rm[k]
-        h_next = h + w * dt if yaw is None else yaw[k]
-        rot = h_next if after else (h if yaw is None else (yaw[k - 1] if k else pose0[2]))
-        xy = xy + dt * np.array([np.cos(rot) * v - np.sin(rot) * vl, np.sin(rot) * v + np.cos(rot) * vl])
-        h = h_next
-        out.append((xy[0], xy[1], h))
-    return np.array(out)
+def integrate(rm: np.ndarray, dt: float, pose0: np.ndarray, after: bool) -> np.ndarray:
+    """(S, 3) root motion -> (S, 3) poses after each step (`root_path`, one path)."""
+    return root_path(rm[:, None], dt, pose0[None], after_step=after)[1:, 0]
+
+
+def with_recorded_heading(rm: np.ndarray, dt: float, pose0: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(S, 3) root motion -> (S, 3) poses, the position stepped with the recorded heading yaw (S,)
+    at each step's start (yaw[-1] of step 0 = pose0's) instead of the integrated yaw rate."""
+    heading = np.concatenate([[pose0[2]], yaw[:-1]])
+    c, s = np.cos(heading), np.sin(heading)
+    d = np.stack([c * rm[:, 0] - s * rm[:, 1], s * rm[:, 0] + c * rm[:, 1]], 1) * dt
+    return np.column_stack([pose0[:2] + np.cumsum(d, 0), yaw])
 
 
 def main() -> None:
@@ -77,7 +79,7 @@ def main() -> None:
                     names[0]: integrate(X[fr[:-1]], dt, P[t0], after=False),
                     names[1]: integrate(X[fr[1:]], dt, P[t0], after=True),
                     names[2]: integrate(X[t0:t0 + H * stride], cdt, P[t0], after=False)[stride - 1::stride],
-                    names[3]: integrate(X[fr[:-1]], dt, P[t0], after=False, yaw=yaw_u[fr[1:]]),
+                    names[3]: with_recorded_heading(X[fr[:-1]], dt, P[t0], yaw_u[fr[1:]]),
                     names[4]: integrate(step, dt, P[t0], after=True),
                 }
                 for n, p in paths.items():

@@ -60,15 +60,12 @@ def load_internal_model(art: Artifact, kind: str, device: str) -> Any:
 def check_model_features(cfg: RunConfig, model: Any, what: str) -> Any:
     """The env must report the features `model` reads (ConfigError naming the setting otherwise);
     returns the model."""
-    from dishctl.sim.features import is_step_motion
+    from dishctl.sim.features import check_step_window
 
     fs, env = model.meta.feature_set, cfg.env
     if fs != env.features:
         raise ConfigError(f"{what} reads feature set {fs!r} but env.features is {env.features!r}: pass --set env.features={fs}")
-    steps = int(round(float(model.dt) * env.control_hz))
-    if is_step_motion(fs) and steps != env.root_motion_steps:
-        raise ConfigError(f"{what} steps every {float(model.dt):g} s ({steps} control steps) but env.root_motion_steps is "
-                          f"{env.root_motion_steps}: pass --set env.root_motion_steps={steps}")
+    check_step_window(fs, env.root_motion_steps, model.dt, env.control_hz, what)
     return model
 
 

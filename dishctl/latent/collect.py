@@ -341,10 +341,8 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
     env_dict = env_cfg.model_dump(mode="json")
     control_dt = 1.0 / env_cfg.control_hz
     n_x = feats.n_features(cfg.feature_set)
-    stride = int(round(cfg.model_dt / control_dt))
-    if feats.is_step_motion(cfg.feature_set) and env_cfg.root_motion_steps != stride:
-        raise ConfigError(f"feature set {cfg.feature_set!r}: env.root_motion_steps is {env_cfg.root_motion_steps} but one "
-                          f"model step is {stride} control steps (model_dt {cfg.model_dt:g} s): set env.root_motion_steps={stride}")
+    feats.check_step_window(cfg.feature_set, env_cfg.root_motion_steps, cfg.model_dt, env_cfg.control_hz,
+                            f"feature set {cfg.feature_set!r}")
     fall_margin = 0
     writer = RolloutWriter(
         path, feature_set=cfg.feature_set, n_s=197, n_x=n_x, n_a=36, n_h=env_cfg.n_h,

@@ -26,36 +26,27 @@ import torch
 
 from dishctl.latent.base import InternalModel
 from dishctl.latent.rollouts import EpisodeSequence
-
-
-def _root_path(rm: np.ndarray, dt: float, pose0: np.ndarray, after_step: bool) -> np.ndarray:
-    from dishctl.latent.train import root_path
-
-    return root_path(rm, dt, pose0, after_step=after_step)
+from dishctl.latent.train import decoded_root_path
 
 
 def open_loop_root_motion(model: InternalModel, ep: EpisodeSequence, t0: int, K: int, S: int, n_particles: int,
                           gen: torch.Generator) -> np.ndarray:
-    """Decoded root motion (S, n, 3) of `n_particles` open-loop rollouts of S steps from frame t0 of
-    `ep`: the state inferred from the K frames ending at t0 (with the commands applied over them),
-    then stepped under the recorded controls (h for DISH / shs', the mean action for sas' / zaz').
-    Row k is step k -> k+1's: decoded before the step, or after it for the step-mean feature sets
-    (`model.meta.step_motion`; integrate with `root_path(..., after_step=model.meta.step_motion)`)."""
+    """Decoded root motion (S+1, n, 3) at the states of `n_particles` open-loop rollouts of S steps
+    from frame t0 of `ep` (row 0: the inferred state): the state inferred from the K frames ending at
+    t0 (with the commands applied over them), then stepped under the recorded controls (h for DISH /
+    shs', the mean action for sas' / zaz'). `train.step_rows` / `decoded_root_path` pick the rows
+    covering the steps for the model's feature set."""
     x_hist = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
     # commands applied at the K history frames (the last, applied from t0 on, is unused)
     h_hist = torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32)
     u = ep.h[t0:t0 + S] if model.control == "h" else ep.a[t0:t0 + S]
     with torch.no_grad():
         state = model.initial_state(x_hist, n_particles, gen, h_hist=h_hist)
-        rms = []
-        after = model.meta.step_motion
+        rms = [model.root_motion(state)]
         for k in range(S):
-            if not after:
-                rms.append(model.root_motion(state))
             noise = torch.randn(n_particles, model.n_noise, generator=gen) if model.n_noise else None
             state = model.step(state, torch.as_tensor(u[k], dtype=torch.float32).expand(n_particles, -1), noise)
-            if after:
-                rms.append(model.root_motion(state))
+            rms.append(model.root_motion(state))
     return torch.stack(rms).numpy().astype(np.float64)
 
 
@@ -85,11 +76,10 @@ def open_loop_root_error(model: InternalModel, episodes: Sequence[EpisodeSequenc
             if not reach:
                 break
             S = max(reach)
-            rm = open_loop_root_motion(model, ep, t0, K, S, n_particles, gen)  # (S, n, 3)
-            pose = _root_path(rm, dt, np.repeat(ep.pose[t0][None], n_particles, 0), after)  # (S+1, n, 3)
-            r0 = t0 + 1 if after else t0  # the recorded frames whose root motion covers steps t0 .. t0+S-1
-            rec = (ep.x[r0:r0 + S][:, idx] * sign)[:, None].astype(np.float64)  # (S, 1, 3)
-            floor = _root_path(rec, dt, ep.pose[t0][None], after)
+            rm = open_loop_root_motion(model, ep, t0, K, S, n_particles, gen)  # (S+1, n, 3)
+            pose = decoded_root_path(rm, dt, after, np.repeat(ep.pose[t0][None], n_particles, 0))  # (S+1, n, 3)
+            rec = (ep.x[t0:t0 + S + 1][:, idx] * sign)[:, None].astype(np.float64)  # (S+1, 1, 3)
+            floor = decoded_root_path(rec, dt, after, ep.pose[t0][None])
             for s in reach:
                 truth = ep.pose[t0 + s, :2]
                 errs[s].append(float(np.linalg.norm(pose[s, :, :2].mean(0) - truth)))

@@ -317,8 +317,9 @@ def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel 
         model = make_model(cfg, train.meta)
         model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
         return model
-    cross = cfg.warm_start_features and model.meta.feature_set != train.meta.feature_set and model.n_x == train.meta.n_x
-    if not cross and (model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x):
+    mismatch = model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x
+    cross = mismatch and cfg.warm_start_features and model.n_x == train.meta.n_x
+    if mismatch and not cross:
         raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
                         f"was built for {model.meta.feature_set!r} (n_x={model.n_x})"
                         + ("; fit_latent.warm_start_features=true crosses between sets of one size" if model.n_x == train.meta.n_x else ""))
@@ -451,11 +452,17 @@ def root_path(root_motion: np.ndarray, dt: float, pose0: np.ndarray | None = Non
     return pose
 
 
+def step_rows(root_motion: np.ndarray, step_motion: bool) -> np.ndarray:
+    """The T rows covering steps 0..T-1 of root motion read at frames 0..T (T+1, ...): frames 0..T-1
+    for the instantaneous feature sets, frames 1..T (each the mean over the step that ends there)
+    for the step sets."""
+    return root_motion[1:] if step_motion else root_motion[:-1]
+
+
 def decoded_root_path(root_motion: np.ndarray, dt: float, step_motion: bool, pose0: np.ndarray | None = None) -> np.ndarray:
-    """`root_path` of the root motion decoded at frames 0..T (T+1, N, 3): frames 0..T-1 for the
-    instantaneous feature sets, frames 1..T (each the mean over the step that ends there) for the
-    step sets. Returns (T+1, N, 3)."""
-    return root_path(root_motion[1:] if step_motion else root_motion[:-1], dt, pose0, after_step=step_motion)
+    """`root_path` of the root motion read at frames 0..T (T+1, N, 3), each feature set in its own
+    order (`step_rows`). Returns (T+1, N, 3)."""
+    return root_path(step_rows(root_motion, step_motion), dt, pose0, after_step=step_motion)
 
 
 @torch.no_grad()

@@ -81,6 +81,14 @@ def is_step_motion(name: str) -> bool:
     return name in STEP_MOTION_SETS
 
 
+def check_step_window(name: str, root_motion_steps: int, model_dt: float, control_hz: float, what: str) -> None:
+    """For a step set, the env's step window must be one model step (ConfigError naming the fix)."""
+    steps = int(round(float(model_dt) * control_hz))
+    if is_step_motion(name) and steps != root_motion_steps:
+        raise ConfigError(f"{what}: one model step ({float(model_dt):g} s) is {steps} control steps but "
+                          f"env.root_motion_steps is {root_motion_steps}: pass --set env.root_motion_steps={steps}")
+
+
 def step_root_motion(pose_prev: np.ndarray, pose_now: np.ndarray, dt: float) -> np.ndarray:
     """(v_fwd, v_left, yaw_rate) (3,): the mean planar root motion from `pose_prev` to `pose_now`
     ((X, Y, yaw) each), dt [s] apart, expressed in `pose_now`'s heading frame (the inverse of

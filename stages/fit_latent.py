@@ -56,6 +56,7 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 # hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
 _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
                     "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0,
+                    "apiae.root_motion_weight": 1.0,
                     "warm_start_features": False}
 
 
@@ -158,8 +159,14 @@ def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool
 
 def _tempered(fc: Any) -> str:
     """How to read the ELBO of a fit whose likelihood is tempered (apiae.likelihood_weight < 1)."""
-    w = fc.apiae.likelihood_weight if fc.model == DISH else 1.0
-    return "" if w == 1.0 else f" (likelihood weighted by {w:g}: not comparable with an untempered ELBO)"
+    if fc.model != DISH:
+        return ""
+    notes = []
+    if fc.apiae.likelihood_weight != 1.0:
+        notes.append(f"likelihood weighted by {fc.apiae.likelihood_weight:g}")
+    if fc.apiae.root_motion_weight != 1.0:
+        notes.append(f"root-motion terms weighted by {fc.apiae.root_motion_weight:g}")
+    return f" ({'; '.join(notes)}: not comparable with an unweighted ELBO)" if notes else ""
 
 
 def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[str, Any], prev: Artifact | None) -> str:

@@ -254,6 +254,52 @@ def test_likelihood_weight_tempers_only_the_reconstruction_term():
         APIAEConfig(likelihood_weight=0.0)
 
 
+def test_weighted_likelihood_counts_a_feature_as_if_observed_w_times_and_passes_gradcheck():
+    """apiae.root_motion_weight: the fused kernel with per-feature weights equals the autograd form,
+    passes gradcheck (row-sparse backward too), and weight 2 on a column is the likelihood of the data
+    with that column observed twice (the decoder's row duplicated)."""
+    dec = GaussianDecoder(3, 5, 7, log_std_min=-1.0, generator=_gen()).double()
+    with torch.no_grad():
+        dec.l2.bias[5:] = torch.tensor([-3.0, 0.2, -0.5, 0.1, -2.0])
+    w = torch.tensor([1.0, 3.0, 1.0, 0.5, 2.0], dtype=torch.float64)
+    dec.set_feature_weight(w)
+    z = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True, generator=_gen(1))
+    x = torch.randn(2, 5, dtype=torch.float64, generator=_gen(2))
+    torch.testing.assert_close(dec.nll(z, x), dec.nll_reference(z, x))
+    for tol in (0.0, 1e-12):
+        f = lambda z, W1, b1, W2, b2, tol=tol: _GaussianNLL.apply(z, x, W1, b1, W2, b2, -1.0, tol, w)  # noqa: E731
+        assert torch.autograd.gradcheck(f, (z, dec.l1.weight, dec.l1.bias, dec.l2.weight, dec.l2.bias))
+    # weight 2 on column 1 == a 6-feature decoder whose column 5 repeats column 1
+    two = GaussianDecoder(3, 5, 7, log_std_min=-1.0, generator=_gen()).double()
+    dup = GaussianDecoder(3, 6, 7, log_std_min=-1.0, generator=_gen()).double()
+    with torch.no_grad():
+        dup.l1.load_state_dict(two.l1.state_dict())
+        rows = [0, 1, 2, 3, 4, 1]
+        dup.l2.weight.copy_(torch.cat([two.l2.weight[rows], two.l2.weight[[5 + r for r in rows]]]))
+        dup.l2.bias.copy_(torch.cat([two.l2.bias[rows], two.l2.bias[[5 + r for r in rows]]]))
+    two.set_feature_weight(torch.tensor([1.0, 2.0, 1.0, 1.0, 1.0]))
+    torch.testing.assert_close(two.nll(z, x), dup.nll(z, x[:, rows]))
+    with pytest.raises(ValueError):
+        dec.set_feature_weight(torch.ones(4))
+
+
+def test_root_motion_weight_weights_only_the_root_motion_columns():
+    m = DishModel(APIAEConfig(root_motion_weight=10.0), META, seed=0)
+    assert m.gen.feature_weight is not None
+    assert m.gen.feature_weight.tolist() == [10.0, 1.0, 10.0, 1.0, 10.0, 1.0, 1.0]  # META's columns 4, 0, 2
+    assert "feature_weight" not in m.state_dict()  # derived from the config, so old files load
+    assert DishModel(APIAEConfig(), META, seed=0).gen.feature_weight is None  # the paper's likelihood
+    plain = DishModel(APIAEConfig(), META, seed=0)
+    plain.load_state_dict(m.state_dict())
+    xn, h = torch.randn(3, 6, 7, generator=_gen(1)), torch.randn(3, 5, 1, generator=_gen(2))
+    cfg = dict(K=6, L=1, R=1, resample=False)
+    a = DishModel(APIAEConfig(**cfg, root_motion_weight=10.0), META, seed=4).elbo_normalised(xn, h, _gen(3)).elbo
+    b = DishModel(APIAEConfig(**cfg), META, seed=4).elbo_normalised(xn, h, _gen(3)).elbo
+    assert torch.isfinite(a).all() and not torch.allclose(a, b)
+    with pytest.raises(ValueError):
+        APIAEConfig(root_motion_weight=0.0)
+
+
 def test_command_scale_multiplies_the_command_in_training_and_planning():
     """apiae.command_scale (the authors' u_ratio): h enters as c * h; the noise keeps its scale."""
     scaled = DishModel(APIAEConfig(init_sigma=0.5, command_scale=2.0), META, seed=0)

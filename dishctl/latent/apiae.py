@@ -105,6 +105,10 @@ class DishModel(InternalModel):
         self.register_buffer("x_std", torch.ones(meta.n_x))
         self.register_buffer("rm_index", torch.tensor(meta.root_motion_index, dtype=torch.long))
         self.register_buffer("rm_sign", torch.tensor(meta.root_motion_sign, dtype=torch.float32))
+        if cfg.root_motion_weight != 1.0:
+            w = torch.ones(meta.n_x)
+            w[self.rm_index] = float(cfg.root_motion_weight)
+            self.gen.set_feature_weight(w)
 
     # ---------------------------------------------------------------- data normalisation
     def set_normalisation(self, x_mean: Tensor | np.ndarray, x_std: Tensor | np.ndarray, **_: Any) -> None:

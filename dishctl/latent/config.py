@@ -32,6 +32,11 @@ class APIAEConfig(StrictModel):
         1.0, gt=0, le=1, description="Weight of the generative log-likelihood in the particle weights and the "
         "ELBO (the authors' DISH code: taus = 0.1): below 1 it tempers the reconstruction term, so a posterior "
         "control u is dearer against it and the prior has to carry the command.")
+    root_motion_weight: float = Field(
+        1.0, gt=0, le=1000, description="Weight of the root-motion features' terms (v_fwd, v_left, yaw rate) in the "
+        "generative log-likelihood, every other feature's being 1 (1 = the paper's likelihood). The planner reads "
+        "only the root motion, which is 3 of n_x features; above 1 the fit spends the 3-D latent on it as if "
+        "each root-motion column were observed that many times. Not the paper's: hashed only when set off 1.")
     command_scale: float = Field(
         1.0, gt=0, description="The command enters the SDE as command_scale * h (the authors' DISH code: "
         "u_ratio = 2.0), in training and in planning alike; the noise keeps its scale.")

@@ -106,7 +106,7 @@ class _GaussianNLL(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, z: Tensor, x: Tensor, W1: Tensor, b1: Tensor, W2: Tensor, b2: Tensor, ls_min: float,
-                row_tol: float = 0.0) -> Tensor:
+                row_tol: float = 0.0, weight: Tensor | None = None) -> Tensor:
         B, L, n_z = z.shape
         n_x = x.shape[-1]
         N = B * L
@@ -117,14 +117,17 @@ class _GaussianNLL(torch.autograd.Function):
         e.view(B, L, n_x).sub_(x.unsqueeze(1))
         g_mu = torch.mul(ls, -2.0).exp_().mul_(e)  # d nll / d mu = (mu - x) / var
         eq = torch.mul(e, g_mu)  # (mu - x)^2 / var
-        nll = ls.sum(-1).add_(eq.sum(-1), alpha=0.5).add_(0.5 * n_x * LOG_2PI).view(B, L)
+        if weight is None:
+            nll = ls.sum(-1).add_(eq.sum(-1), alpha=0.5).add_(0.5 * n_x * LOG_2PI).view(B, L)
+        else:  # feature j's term counted weight[j] times
+            nll = (ls @ weight).add_(eq @ weight, alpha=0.5).add_(0.5 * float(weight.sum()) * LOG_2PI).view(B, L)
         ctx.ls_min, ctx.row_tol = ls_min, row_tol
-        ctx.save_for_backward(z2, hid, g_mu, eq, ls, W1, W2)
+        ctx.save_for_backward(z2, hid, g_mu, eq, ls, W1, W2, weight)
         return nll
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:
-        z2, hid, g_mu, eq, ls, W1, W2 = ctx.saved_tensors
+        z2, hid, g_mu, eq, ls, W1, W2, weight = ctx.saved_tensors
         N, n_x = g_mu.shape
         gcol = g.reshape(N, 1)
         rows = None
@@ -138,6 +141,9 @@ class _GaussianNLL(torch.autograd.Function):
         # d nll / d ls = 1 - (mu - x)^2 / var where the log-std is above its floor, else 0
         free = ls.gt(ctx.ls_min).to(ls.dtype)
         G_mu, G_ls = g_mu * gcol, free.sub_(eq * free).mul_(gcol)  # (M, n_x) each, M kept rows
+        if weight is not None:
+            G_mu.mul_(weight)
+            G_ls.mul_(weight)
         dW2 = torch.cat([G_mu.t() @ hid, G_ls.t() @ hid], dim=0)  # (2 n_x, H)
         db2 = torch.cat([G_mu.sum(0), G_ls.sum(0)])
         dhid = (G_mu @ W2[:n_x]).addmm_(G_ls, W2[n_x:])  # (M, H)
@@ -150,7 +156,7 @@ class _GaussianNLL(torch.autograd.Function):
             if rows is not None:
                 dz_rows = torch.zeros(N, W1.shape[1], dtype=g.dtype, device=g.device).index_copy_(0, rows, dz_rows)
             dz = dz_rows.view(g.shape[0], g.shape[1], -1)
-        return dz, None, dW1, db1, dW2, db2, None, None
+        return dz, None, dW1, db1, dW2, db2, None, None, None
 
 
 def _locally_linear_step(z: Tensor, v: Tensor, Wg: Tensor, cg: Tensor, Mv: Tensor,
@@ -206,6 +212,19 @@ class GaussianDecoder(nn.Module):
         self.n_z, self.n_x, self.log_std_min = n_z, n_x, float(log_std_min)
         self.l1 = init_linear_(nn.Linear(n_z, n_hidden), generator)
         self.l2 = init_linear_(nn.Linear(n_hidden, 2 * n_x), generator)
+        self.feature_weight: Tensor | None
+        self.register_buffer("feature_weight", None, persistent=False)
+
+    def set_feature_weight(self, weight: Tensor | None) -> None:
+        """Per-feature weights (n_x,) of the log-likelihood's terms (None: every feature 1, the
+        paper's likelihood). Derived from the config, so not part of the state dict."""
+        if weight is None:
+            self.feature_weight = None
+            return
+        w = torch.as_tensor(weight).to(self.l1.weight).reshape(-1)
+        if w.shape[0] != self.n_x or not bool((w > 0).all()):
+            raise ValueError(f"feature weights must be {self.n_x} positive numbers")
+        self.feature_weight = w
 
     def forward(self, z: Tensor, detach_params: bool = False) -> tuple[Tensor, Tensor]:
         """z (..., n_z) -> mean (..., n_x), log-std (..., n_x) (autograd; any leading shape).
@@ -232,13 +251,15 @@ class GaussianDecoder(nn.Module):
         """Fused -log p(x | z): z (B, L, n_z), x (B, n_x) -> (B, L). `row_tol` > 0: row-sparse
         backward (see `_GaussianNLL`)."""
         return _GaussianNLL.apply(z.contiguous(), x, self.l1.weight, self.l1.bias, self.l2.weight,
-                                  self.l2.bias, self.log_std_min, float(row_tol))
+                                  self.l2.bias, self.log_std_min, float(row_tol), self.feature_weight)
 
     def nll_reference(self, z: Tensor, x: Tensor) -> Tensor:
         """The same quantity composed from autograd ops (used to check the fused version)."""
         mu, ls = self(z)
         r = (x.unsqueeze(1) - mu) * torch.exp(-ls)
-        return (0.5 * r * r + ls).sum(-1) + 0.5 * self.n_x * LOG_2PI
+        terms = 0.5 * r * r + ls + 0.5 * LOG_2PI
+        w = self.feature_weight
+        return terms.sum(-1) if w is None else terms @ w
 
 
 class BackwardRNN(nn.Module):

@@ -1,6 +1,8 @@
 """End to end through the CLI: the smoke profile's L = 2 DISH loop (Algorithm 2) on the real
 humanoid, resumed as 'up to date', an iteration-1 change rerunning exactly what depends on it in
-both iterations, and an iteration-2-only change planned (`--dry-run`) to rerun iteration 2 only."""
+both iterations, and an iteration-2-only change planned (`--dry-run`) to rerun iteration 2 only.
+The same run carries the staged-artifact contract of the L = 1 loop (`make demo`'s pipeline): its
+stages planned on these artifacts, `artifacts verify`, and `dishctl report` reading every table."""
 
 from __future__ import annotations
 
@@ -27,6 +29,14 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     for l, stage in STAGES:
         assert (root / "e2e" / f"iter-{l}" / stage / "manifest.json").is_file(), (l, stage)
+    # pybullet's C-level output (urdfdom warnings, the build banner) is captured in every stage
+    noise = [ln for ln in (first.stdout + first.stderr).splitlines()
+             if "b3Warning" in ln or "urdfdom" in ln or "pybullet build time" in ln]
+    assert not noise, noise[:3]
+    fit1 = json.loads((root / "e2e/iter-1/fit-latent-dish/manifest.json").read_text())
+    col1 = json.loads((root / "e2e/iter-1/collect-rollouts/manifest.json").read_text())
+    assert fit1["inputs"][0]["id"] == "e2e/iter-1/collect-rollouts"
+    assert col1["inputs"][0]["id"] == "e2e/iter-1/imitate" and col1["metrics"]["n_windows"] > 0
 
     # iteration 2 trained from iteration 1: warm start and the planner's model are its inputs
     im2 = json.loads((root / "e2e/iter-2/imitate/manifest.json").read_text())
@@ -47,6 +57,36 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
     again = _dishctl(*base)
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stdout.count("up to date") == len(STAGES), again.stdout[-3000:]
+    # the L = 1 loop on the same artifacts: its first three stages are these, its evaluate and
+    # navigate at iteration 1 are still to run
+    l1 = _dishctl(*base[:-2], "--dry-run")
+    assert l1.returncode == 0, l1.stderr[-2000:]
+    assert l1.stdout.count("up to date") == 3 and l1.stdout.count("run:") == 2, l1.stdout[-3000:]
+
+    verify = _dishctl("artifacts", "verify", "--artifacts", str(root))
+    assert verify.returncode == 0 and "0 corrupt" in verify.stdout
+
+    # the report reads every table from these artifacts and names each one's lineage
+    rep = _dishctl("report", "--run", "e2e", "--artifacts", str(root))
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    md = (root / "e2e" / "report" / "report.md").read_text()
+    comp1 = json.loads((root / "e2e/iter-2/evaluate/metrics.json").read_text())["comp1"]
+    for name, it, paper in (("DISH", 1, "0.158"), ("DISH+", 2, "0.151")):  # the paper's plan-ref beside ours
+        dish = next(r for r in comp1 if r["model"] == "dish" and int(r["iteration"]) == it)
+        row = next(ln for ln in md.splitlines() if ln.startswith(f"| {name} |"))
+        assert f"| {dish['episodes']} | {dish['falls']} |" in row and f"{dish['plan_ref']:.3f}" in row, row
+        assert paper in row, row
+    assert "`e2e/iter-2/navigate-bugtrap-particle-dish`" in md and "## 5. Lineage" in md
+    assert "`dishctl pipeline --config" in md  # the command recorded in the manifests
+    figs = [ln.split("](")[1].rstrip(")") for ln in md.splitlines() if ln.startswith("![")]
+    assert figs and all((root / "e2e" / "report" / f).is_file() for f in figs)  # linked in place
+    away = _dishctl("report", "--run", "e2e", "--artifacts", str(root), "--out", str(tmp_path / "rep"))
+    assert away.returncode == 0, away.stderr[-2000:]
+    figs = [ln.split("](")[1].rstrip(")") for ln in (tmp_path / "rep" / "report.md").read_text().splitlines()
+            if ln.startswith("![")]
+    assert figs and all(f.startswith("fig/") and (tmp_path / "rep" / f).is_file() for f in figs)  # copied
+    missing = _dishctl("report", "--run", "nope", "--artifacts", str(root))
+    assert missing.returncode != 0 and "run 'nope' has no finished artifacts" in missing.stderr
 
     # an iteration-1 field: collect-rollouts (1) and everything downstream of it in both iterations
     changed = _dishctl(*base, "--set", "collect.episodes=5")

@@ -1,0 +1,137 @@
+"""How far can a DISH prior's dynamics alone be fitted to the root path 5 s ahead?
+
+    PYTHONPATH=. .venv/bin/python benchmarks/latent_path_probe.py reference/iter-1/fit-latent-dish \
+        [--steps 1000] [--lr 1e-3] [--threads 2] [--save probe.pt]
+
+A probe, not a fit: it asks whether DISH's long-horizon error (issue 12: 1.02 m at 5 s against
+shs' 0.42 m) is the ELBO's choice of dynamics or a limit of the state the model infers.
+
+1. From every start (every 0.5 s) of the fit's *training* episodes, the state is inferred as the
+   planner infers it (`initial_state`: the last 10 frames and their commands, 8 particles), with
+   the model as fitted. These particles are then held fixed.
+2. Only the latent SDE's drift and command gain (`model.dyn`) are trained, by Adam on minibatches of
+   256 starts. The loss is the squared distance between the particle-mean planar root position and the
+   recorded one at every step of 5 s, with the prior rolled out without noise under the recorded
+   commands and the decoded root motion integrated as `dishctl.latent.quality` integrates it (the
+   heading before the step). The decoder and the inference net are left as they are, so the
+   reconstruction does not change.
+3. Before and after, on the *held-out* episodes: `open_loop_root_error` (the fit-latent metric: state
+   re-inferred with the changed prior, 32 particles, noise on) and the held-out ELBO on every n-th
+   window (about 256 windows, R = 4, seed 0).
+
+If the probe cannot bring the held-out 5 s error near shs', nor keep the ELBO while it tries, then
+the 3-D state inferred from 1 s of frames does not carry what the 5 s path needs. Then no
+reweighting of the ELBO closes the gap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from dishctl.latent.quality import open_loop_root_error
+from dishctl.latent.rollouts import read_attrs, read_episodes, read_windows
+from dishctl.store import ArtifactStore
+from stages._inputs import load_internal_model
+
+K, S, N_PART, HOP, BATCH = 10, 50, 8, 5, 256
+
+
+def training_starts(model, episodes, gen):
+    """Inferred particles (M, n, n_z), recorded commands (M, S, n_h), start pose (M, 3) and the
+    recorded positions (M, S+1, 2) of every start."""
+    z0, hs, p0, truth = [], [], [], []
+    for ep in episodes:
+        for t0 in range(K - 1, len(ep) - S - 1, HOP):
+            xh = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
+            hh = torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32)
+            with torch.no_grad():
+                z0.append(model.initial_state(xh, N_PART, gen, h_hist=hh))
+            hs.append(torch.as_tensor(ep.h[t0:t0 + S], dtype=torch.float32))
+            p0.append(torch.as_tensor(ep.pose[t0], dtype=torch.float32))
+            truth.append(torch.as_tensor(ep.pose[t0:t0 + S + 1, :2], dtype=torch.float32))
+    return torch.stack(z0), torch.stack(hs), torch.stack(p0), torch.stack(truth)
+
+
+def rollout(model, z0, hs, p0):
+    """Particle-mean planar positions (M, S, 2) after steps 1..S, differentiable in model.dyn."""
+    M, n = z0.shape[:2]
+    z = z0.reshape(M * n, -1)
+    X, Y, yaw = (p0[:, i].repeat_interleave(n) for i in range(3))
+    out = []
+    for k in range(S):
+        rm = model.root_motion(z)  # (v_fwd, v_left, yaw_rate); heading before the step, as quality does
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        X = X + (c * rm[:, 0] - s * rm[:, 1]) * model.dt
+        Y = Y + (s * rm[:, 0] + c * rm[:, 1]) * model.dt
+        yaw = yaw + rm[:, 2] * model.dt
+        z = model.step(z, hs[:, k].repeat_interleave(n, 0), None)
+        out.append(torch.stack([X, Y], -1).view(M, n, 2).mean(1))
+    return torch.stack(out, 1)
+
+
+def held_elbo(model, path, held):
+    ws = read_windows(path, K=K)
+    hw = ws.subset(np.flatnonzero(np.isin(ws.episode, held)))
+    idx = np.arange(0, len(hw.x), max(1, len(hw.x) // 256))
+    xn = model.normalise(torch.as_tensor(hw.x[idx], dtype=torch.float32))
+    with torch.no_grad():
+        res = model.elbo_normalised(xn, torch.as_tensor(hw.h[idx], dtype=torch.float32), torch.Generator().manual_seed(0))
+    return float(res.elbo.mean())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("artifact", help="a DISH fit-latent artifact id, e.g. reference/iter-1/fit-latent-dish")
+    ap.add_argument("--steps", type=int, default=1000, help="Adam steps on the dynamics")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--save", default=None, help="write the probed model's state dict here")
+    ap.add_argument("--artifacts", default="artifacts")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    st = ArtifactStore(args.artifacts)
+    art = st.get(args.artifact)
+    model = load_internal_model(art, art.manifest["variant"], "cpu")
+    if model.kind != "dish" or model.meta.step_motion:
+        raise SystemExit("the probe takes a DISH model on an instantaneous feature set (vel90)")
+    roll = st.get(art.manifest["extra"]["rollouts"])
+    path = roll.file("rollouts.h5")
+    held = [int(e) for e in art.manifest["extra"]["held_out_episodes"]]
+    train_ids = [e for e in range(int(read_attrs(path)["n_episodes"])) if e not in held]
+    train, held_eps = read_episodes(path, train_ids), read_episodes(path, held)
+    t0 = time.time()
+    Z, H, P, T = training_starts(model, train, torch.Generator().manual_seed(0))
+    print(f"{art.id}: {len(Z)} training starts from {len(train)} episodes ({time.time() - t0:.0f} s); "
+          f"{len(held_eps)} held-out episodes", flush=True)
+
+    def report(tag: str) -> None:
+        r = open_loop_root_error(model, held_eps, K, n_particles=32, seed=0)
+        with torch.no_grad():
+            fit = float(((rollout(model, Z[:400], H[:400], P[:400]) - T[:400, 1:]) ** 2).sum(-1).mean().sqrt())
+        print(f"{tag}: held-out open-loop error 1 s {r['root_err_1s']:.3f} m, 5 s {r['root_err_5s']:.3f} m "
+              f"(floor {r['floor_root_err_5s']:.3f}); held-out ELBO {held_elbo(model, path, held):.1f}; "
+              f"training starts' path RMS over 5 s {fit:.3f} m", flush=True)
+
+    report("before")
+    opt = torch.optim.Adam(model.dyn.parameters(), lr=args.lr)
+    g = torch.Generator().manual_seed(1)
+    t0 = time.time()
+    for it in range(args.steps):
+        b = torch.randint(0, len(Z), (BATCH,), generator=g)
+        loss = ((rollout(model, Z[b], H[b], P[b]) - T[b, 1:]) ** 2).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if it % 100 == 0 or it == args.steps - 1:
+            print(f"  step {it}: minibatch path RMS {float(loss.detach().sqrt()):.3f} m ({time.time() - t0:.0f} s)", flush=True)
+    report(f"after {args.steps} steps")
+    if args.save:
+        torch.save(model.state_dict(), args.save)
+
+
+if __name__ == "__main__":
+    main()

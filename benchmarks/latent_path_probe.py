@@ -22,6 +22,12 @@ shs' 0.42 m) is the ELBO's choice of dynamics or a limit of the state the model 
 If the probe cannot bring the held-out 5 s error near shs', nor keep the ELBO while it tries, then
 the 3-D state inferred from 1 s of frames does not carry what the 5 s path needs. Then no
 reweighting of the ELBO closes the gap.
+
+`--train dyn+inf` asks the next question: can a 3-D state carry it when the inference is trained
+for the path too? The state then comes from a differentiable inference instead of the particle
+filter: the inference net's q0 mean at the first of the 10 frames, stepped through them under the
+recorded commands plus its feed-forward controls. The inference net and the dynamics are trained
+together. The held-out 5 s error is then also measured with that inference ("det."), before and after.
 """
 
 from __future__ import annotations
@@ -54,6 +60,26 @@ def training_starts(model, episodes, gen):
             p0.append(torch.as_tensor(ep.pose[t0], dtype=torch.float32))
             truth.append(torch.as_tensor(ep.pose[t0:t0 + S + 1, :2], dtype=torch.float32))
     return torch.stack(z0), torch.stack(hs), torch.stack(p0), torch.stack(truth)
+
+
+def history(episodes):
+    """Normalisable frames (M, K, n_x) and commands (M, K-1, n_h) of every start, as `training_starts`."""
+    xs, hs = [], []
+    for ep in episodes:
+        for t0 in range(K - 1, len(ep) - S - 1, HOP):
+            xs.append(torch.as_tensor(ep.x[t0 - K + 1:t0 + 1], dtype=torch.float32))
+            hs.append(torch.as_tensor(ep.h[t0 - K + 1:t0], dtype=torch.float32))
+    return torch.stack(xs), torch.stack(hs)
+
+
+def det_state(model, xh, hh):
+    """(M, 1, n_z): q0's mean at the first frame, stepped through the history under the recorded
+    commands plus the inference net's feed-forward controls (no noise, no particles)."""
+    mu0, _, uff = model.inf(model.normalise(xh))
+    z = mu0
+    for k in range(K - 1):
+        z = model.dyn.euler(z, model.cfg.command_scale * hh[:, k] + uff[:, k], model.dt)
+    return z.unsqueeze(1)
 
 
 def rollout(model, z0, hs, p0):
@@ -89,6 +115,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000, help="Adam steps on the dynamics")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--train", choices=("dyn", "dyn+inf"), default="dyn",
+                    help="dyn: the dynamics from the particle filter's states; dyn+inf: the inference net too, "
+                         "from a differentiable inference")
     ap.add_argument("--save", default=None, help="write the probed model's state dict here")
     ap.add_argument("--artifacts", default="artifacts")
     args = ap.parse_args()
@@ -108,21 +137,36 @@ def main() -> None:
     print(f"{art.id}: {len(Z)} training starts from {len(train)} episodes ({time.time() - t0:.0f} s); "
           f"{len(held_eps)} held-out episodes", flush=True)
 
+    joint = args.train == "dyn+inf"
+    if joint:
+        XH, HH = history(train)
+        _, Hh, Ph, Th = training_starts(model, held_eps, torch.Generator().manual_seed(0))
+        XHh, HHh = history(held_eps)
+
+    def start_state(b: torch.Tensor | slice) -> torch.Tensor:
+        return det_state(model, XH[b], HH[b]) if joint else Z[b]
+
     def report(tag: str) -> None:
         r = open_loop_root_error(model, held_eps, K, n_particles=32, seed=0)
         with torch.no_grad():
-            fit = float(((rollout(model, Z[:400], H[:400], P[:400]) - T[:400, 1:]) ** 2).sum(-1).mean().sqrt())
+            fit = float(((rollout(model, start_state(slice(0, 400)), H[:400], P[:400]) - T[:400, 1:]) ** 2)
+                        .sum(-1).mean().sqrt())
+            det = ""
+            if joint:
+                e = (rollout(model, det_state(model, XHh, HHh), Hh, Ph) - Th[:, 1:]).norm(dim=-1)  # (M, S)
+                det = f"; det. inference, held out: 1 s {float(e[:, 9].mean()):.3f} m, 5 s {float(e[:, -1].mean()):.3f} m"
         print(f"{tag}: held-out open-loop error 1 s {r['root_err_1s']:.3f} m, 5 s {r['root_err_5s']:.3f} m "
               f"(floor {r['floor_root_err_5s']:.3f}); held-out ELBO {held_elbo(model, path, held):.1f}; "
-              f"training starts' path RMS over 5 s {fit:.3f} m", flush=True)
+              f"training starts' path RMS over 5 s {fit:.3f} m{det}", flush=True)
 
     report("before")
-    opt = torch.optim.Adam(model.dyn.parameters(), lr=args.lr)
+    params = list(model.dyn.parameters()) + (list(model.inf.parameters()) if joint else [])
+    opt = torch.optim.Adam(params, lr=args.lr)
     g = torch.Generator().manual_seed(1)
     t0 = time.time()
     for it in range(args.steps):
         b = torch.randint(0, len(Z), (BATCH,), generator=g)
-        loss = ((rollout(model, Z[b], H[b], P[b]) - T[b, 1:]) ** 2).sum(-1).mean()
+        loss = ((rollout(model, start_state(b), H[b], P[b]) - T[b, 1:]) ** 2).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -28,6 +28,10 @@ for the path too? The state then comes from a differentiable inference instead o
 filter: the inference net's q0 mean at the first of the 10 frames, stepped through them under the
 recorded commands plus its feed-forward controls. The inference net and the dynamics are trained
 together. The held-out 5 s error is then also measured with that inference ("det."), before and after.
+
+`--elbo-weight w` (with `--train dyn+inf`) adds w times minus the APIAE ELBO of 64 training windows
+per step, and trains the decoder too. It is a joint objective, path loss plus the ELBO: can both be
+held at once?
 """
 
 from __future__ import annotations
@@ -118,6 +122,9 @@ def main() -> None:
     ap.add_argument("--train", choices=("dyn", "dyn+inf"), default="dyn",
                     help="dyn: the dynamics from the particle filter's states; dyn+inf: the inference net too, "
                          "from a differentiable inference")
+    ap.add_argument("--elbo-weight", type=float, default=0.0,
+                    help="with --train dyn+inf: add this times minus the ELBO of 64 training windows per step, "
+                         "and train the decoder too")
     ap.add_argument("--save", default=None, help="write the probed model's state dict here")
     ap.add_argument("--artifacts", default="artifacts")
     args = ap.parse_args()
@@ -160,18 +167,29 @@ def main() -> None:
               f"training starts' path RMS over 5 s {fit:.3f} m{det}", flush=True)
 
     report("before")
+    if args.elbo_weight > 0 and not joint:
+        raise SystemExit("--elbo-weight needs --train dyn+inf")
     params = list(model.dyn.parameters()) + (list(model.inf.parameters()) if joint else [])
+    if args.elbo_weight > 0:
+        params += list(model.gen.parameters())
+        ws = read_windows(path, K=K)
+        tw = ws.subset(np.flatnonzero(~np.isin(ws.episode, held)))
+        TX = model.normalise(torch.as_tensor(tw.x, dtype=torch.float32))
+        TH = torch.as_tensor(tw.h, dtype=torch.float32)
     opt = torch.optim.Adam(params, lr=args.lr)
     g = torch.Generator().manual_seed(1)
     t0 = time.time()
     for it in range(args.steps):
         b = torch.randint(0, len(Z), (BATCH,), generator=g)
         loss = ((rollout(model, start_state(b), H[b], P[b]) - T[b, 1:]) ** 2).sum(-1).mean()
+        if args.elbo_weight > 0:
+            wb = torch.randint(0, len(TX), (64,), generator=g)
+            loss = loss - args.elbo_weight * model.elbo_normalised(TX[wb], TH[wb], g).elbo.mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
         if it % 100 == 0 or it == args.steps - 1:
-            print(f"  step {it}: minibatch path RMS {float(loss.detach().sqrt()):.3f} m ({time.time() - t0:.0f} s)", flush=True)
+            print(f"  step {it}: minibatch loss {float(loss.detach()):.4f} ({time.time() - t0:.0f} s)", flush=True)
     report(f"after {args.steps} steps")
     if args.save:
         torch.save(model.state_dict(), args.save)

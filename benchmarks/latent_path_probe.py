@@ -50,36 +50,32 @@ from stages._inputs import load_internal_model
 K, S, N_PART, HOP, BATCH = 10, 50, 8, 5, 256
 
 
-def training_starts(model, episodes, gen):
-    """Inferred particles (M, n, n_z), recorded commands (M, S, n_h), start pose (M, 3) and the
-    recorded positions (M, S+1, 2) of every start."""
-    z0, hs, p0, truth = [], [], [], []
+def start_grid(episodes):
+    """Every start t0 (every HOP steps, S steps left): the K frames ending at t0 (M, K, n_x), the
+    commands applied at them (M, K, n_h; the last is unused by the inference), the recorded
+    commands of the next S steps (M, S, n_h), the pose at t0 (M, 3) and the recorded positions
+    (M, S+1, 2)."""
+    xh, hh, hs, p0, truth = [], [], [], [], []
     for ep in episodes:
         for t0 in range(K - 1, len(ep) - S - 1, HOP):
-            xh = torch.as_tensor(ep.x[t0 - K + 1:t0 + 1])
-            hh = torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32)
-            with torch.no_grad():
-                z0.append(model.initial_state(xh, N_PART, gen, h_hist=hh))
+            xh.append(torch.as_tensor(ep.x[t0 - K + 1:t0 + 1], dtype=torch.float32))
+            hh.append(torch.as_tensor(np.concatenate([ep.h[t0 - K + 1:t0], ep.h[t0:t0 + 1]]), dtype=torch.float32))
             hs.append(torch.as_tensor(ep.h[t0:t0 + S], dtype=torch.float32))
             p0.append(torch.as_tensor(ep.pose[t0], dtype=torch.float32))
             truth.append(torch.as_tensor(ep.pose[t0:t0 + S + 1, :2], dtype=torch.float32))
-    return torch.stack(z0), torch.stack(hs), torch.stack(p0), torch.stack(truth)
+    return tuple(torch.stack(v) for v in (xh, hh, hs, p0, truth))
 
 
-def history(episodes):
-    """Normalisable frames (M, K, n_x) and commands (M, K-1, n_h) of every start, as `training_starts`."""
-    xs, hs = [], []
-    for ep in episodes:
-        for t0 in range(K - 1, len(ep) - S - 1, HOP):
-            xs.append(torch.as_tensor(ep.x[t0 - K + 1:t0 + 1], dtype=torch.float32))
-            hs.append(torch.as_tensor(ep.h[t0 - K + 1:t0], dtype=torch.float32))
-    return torch.stack(xs), torch.stack(hs)
+def pf_states(model, xh, hh, gen):
+    """(M, N_PART, n_z): the particle filter's inferred particles at every start, as the planner infers."""
+    with torch.no_grad():
+        return torch.stack([model.initial_state(x, N_PART, gen, h_hist=h) for x, h in zip(xh, hh)])
 
 
 def det_state(model, xh, hh):
     """(M, 1, n_z): q0's mean at the first frame, stepped through the history under the recorded
     commands plus the inference net's feed-forward controls (no noise, no particles)."""
-    mu0, _, uff = model.inf(model.normalise(xh))
+    mu0, _, uff = model.inf(model.normalise(xh))  # hh: (M, K, n_h), the last command unused
     z = mu0
     for k in range(K - 1):
         z = model.dyn.euler(z, model.cfg.command_scale * hh[:, k] + uff[:, k], model.dt)
@@ -140,15 +136,14 @@ def main() -> None:
     train_ids = [e for e in range(int(read_attrs(path)["n_episodes"])) if e not in held]
     train, held_eps = read_episodes(path, train_ids), read_episodes(path, held)
     t0 = time.time()
-    Z, H, P, T = training_starts(model, train, torch.Generator().manual_seed(0))
+    XH, HH, H, P, T = start_grid(train)
+    Z = pf_states(model, XH, HH, torch.Generator().manual_seed(0))
     print(f"{art.id}: {len(Z)} training starts from {len(train)} episodes ({time.time() - t0:.0f} s); "
           f"{len(held_eps)} held-out episodes", flush=True)
 
     joint = args.train == "dyn+inf"
     if joint:
-        XH, HH = history(train)
-        _, Hh, Ph, Th = training_starts(model, held_eps, torch.Generator().manual_seed(0))
-        XHh, HHh = history(held_eps)
+        XHh, HHh, Hh, Ph, Th = start_grid(held_eps)
 
     def start_state(b: torch.Tensor | slice) -> torch.Tensor:
         return det_state(model, XH[b], HH[b]) if joint else Z[b]

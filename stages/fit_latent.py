@@ -158,7 +158,8 @@ def run(cfg: RunConfig, store: ArtifactStore, *, iteration: int = 1, force: bool
 
 
 def _tempered(fc: Any) -> str:
-    """How to read the ELBO of a fit whose likelihood is tempered (apiae.likelihood_weight < 1)."""
+    """How to read the ELBO of a fit whose likelihood is weighted (apiae.likelihood_weight or
+    apiae.root_motion_weight off 1)."""
     if fc.model != DISH:
         return ""
     notes = []

@@ -215,12 +215,9 @@ class GaussianDecoder(nn.Module):
         self.feature_weight: Tensor | None
         self.register_buffer("feature_weight", None, persistent=False)
 
-    def set_feature_weight(self, weight: Tensor | None) -> None:
-        """Per-feature weights (n_x,) of the log-likelihood's terms (None: every feature 1, the
+    def set_feature_weight(self, weight: Tensor) -> None:
+        """Per-feature weights (n_x,) of the log-likelihood's terms (unset: every feature 1, the
         paper's likelihood). Derived from the config, so not part of the state dict."""
-        if weight is None:
-            self.feature_weight = None
-            return
         w = torch.as_tensor(weight).to(self.l1.weight).reshape(-1)
         if w.shape[0] != self.n_x or not bool((w > 0).all()):
             raise ValueError(f"feature weights must be {self.n_x} positive numbers")

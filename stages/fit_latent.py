@@ -57,7 +57,8 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
 _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
                     "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0,
                     "apiae.root_motion_weight": 1.0,
-                    "warm_start_features": False}
+                    "warm_start_features": False, "path_loss_weight": None, "path_horizon_s": 5.0,
+                    "path_start_every_s": 0.5, "path_starts": 256}
 
 
 def _hashed_config(fc: Any) -> dict[str, Any]:
@@ -94,9 +95,12 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
     held_eps = sorted(set(held.episode.tolist()))
     episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
+    path_loss = fc.path_loss_weight is not None
+    train_eps = read_episodes(roll.file(ROLLOUTS_FILE), sorted(set(train.episode.tolist()))) if path_loss else None
     with tensorboard_scalars(w, ctx.progress, "epoch", TB_GROUPS, strip_prefix=True) as scalars:
         res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init,
-                  scalars=scalars, episodes=episodes if fc.open_loop_every is not None else None)
+                  scalars=scalars, episodes=episodes if fc.open_loop_every is not None or path_loss else None,
+                  train_episodes=train_eps)
     res.model.save(w.dir / MODEL_FILE)
     write_curve_csv(res.curve, w.dir / "curve.csv")
     plot_curve(res.curve, w.dir / "curve.png", title=f"fit-latent {model}: {roll.id}")
@@ -126,6 +130,9 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
     if "held_elbo" in m:
         lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
                      f"({m['held_elbo_first_pass']:.2f} at R = 1){_tempered(fc)}")
+    if "held_path_mse" in m:
+        lines.append(f"objective: -ELBO + {fc.path_loss_weight:g} x path MSE; held-out path MSE {m['held_path_mse']:.4f} m^2, "
+                     f"RMS at {fc.path_horizon_s:g} s {m['held_path_rms_end']:.3f} m")
     errs = [f"{h}: {m[f'root_err_{h}']:.3f} m (floor {m[f'floor_root_err_{h}']:.3f})" for h in ("1s", "5s")
             if f"root_err_{h}" in m]
     if errs:
@@ -192,6 +199,12 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
     if "held_elbo" in m:
         lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
                      f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass){_tempered(fc)}")
+    if fc.path_loss_weight is not None:
+        lines.append(f"- objective: minus the ELBO plus {fc.path_loss_weight:g} nats per m^2 of the open-loop path MSE "
+                     f"over {fc.path_horizon_s:g} s ({fc.path_starts} training starts per step, every "
+                     f"{fc.path_start_every_s:g} s of the episodes; `dishctl.latent.pathloss`), not the paper's ELBO "
+                     f"alone; held-out path MSE {m['held_path_mse']:.4f} m^2, RMS error at {fc.path_horizon_s:g} s "
+                     f"{m['held_path_rms_end']:.3f} m (the loss's deterministic inference)")
     for h in ("1s", "5s"):
         if f"root_err_{h}" in m:
             lines.append(f"- open-loop root-position error after {h[:-1]} s on held-out episodes: {m[f'root_err_{h}']:.3f} m "

@@ -148,8 +148,8 @@ def test_a_fit_in_processes_matches_the_fit_in_threads(tmp_path):
 
 
 def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
-    """shard_workers is an execution choice (not hashed); apiae.likelihood_weight / command_scale
-    are hashed only when set off their defaults, so the shipped reference fit keeps its identity."""
+    """shard_workers is an execution choice (not hashed); apiae.likelihood_weight / command_scale and
+    the path loss's settings are hashed only when set off their defaults, so the shipped reference fit keeps its identity."""
     from pathlib import Path
 
     from dishctl.config import load_run_config
@@ -177,6 +177,9 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     assert hashed(["fit_latent.apiae.likelihood_weight=1.0", "fit_latent.apiae.command_scale=1.0"]) == shipped["config_hash"]
     assert hashed(["fit_latent.apiae.likelihood_weight=0.1"]) != shipped["config_hash"]
     assert hashed(["fit_latent.apiae.command_scale=2.0"]) != shipped["config_hash"]
+    assert hashed(["fit_latent.path_horizon_s=5.0", "fit_latent.path_starts=256",
+                   "fit_latent.path_start_every_s=0.5"]) == shipped["config_hash"]
+    assert hashed(["fit_latent.path_loss_weight=3000"]) != shipped["config_hash"]
 
 
 def _make_in_daemon(q):

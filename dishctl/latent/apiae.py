@@ -46,6 +46,7 @@ from dishctl.latent.base import InternalModel
 from dishctl.latent.config import APIAEConfig
 from dishctl.latent.io import ModelMeta, load_weights, read_payload, save_model
 from dishctl.latent.nets import BackwardRNN, GaussianDecoder, LocallyLinear
+from dishctl.latent.pathloss import path_mse
 from dishctl.particles import systematic_resample
 from dishctl.registry import DISH
 
@@ -247,11 +248,19 @@ class DishModel(InternalModel):
 
     # ---------------------------------------------------------------- what the fit loop calls
     def loss(self, batch: Any, generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
-        """Minus the APIAE ELBO (nats per window), averaged over the batch."""
+        """Minus the APIAE ELBO (nats per window), averaged over the batch; plus `batch.path_weight`
+        times the open-loop path MSE of `batch.path` when the batch carries path-loss starts
+        (`fit_latent.path_loss_weight`, `dishctl.latent.pathloss`)."""
         res = self.elbo_normalised(batch.xn, batch.h, generator)
         loss = -res.elbo.mean()
-        value = loss.item()
-        return loss, {"loss": value, "elbo": -value, "ess": float(res.ess.mean())}
+        elbo = -loss.item()
+        stats = {"elbo": elbo, "ess": float(res.ess.mean())}
+        path = getattr(batch, "path", None)
+        if path is not None and len(path):
+            mse = path_mse(self, path)
+            loss = loss + batch.path_weight * mse
+            stats["path_mse"] = mse.item()
+        return loss, {"loss": loss.item(), **stats}
 
     @torch.no_grad()
     def evaluate(self, batch: Any, generator: torch.Generator | None = None) -> dict[str, float]:

@@ -140,6 +140,17 @@ class FitLatentConfig(StrictModel):
         "select", description="What early stopping waits on: 'select' = the selection metric (select_on); "
         "'objective' = the held-out objective (DISH: ELBO), so the fit runs until the ELBO stops rising while "
         "the kept weights are still the best by select_on.")
+    path_loss_weight: Optional[float] = Field(
+        None, gt=0, description="DISH only: add this many nats per m^2 of the open-loop path loss to minus the "
+        "ELBO (`dishctl.latent.pathloss`): the squared planar root-position error over path_horizon_s, the state "
+        "inferred from the K frames before each start and rolled out without noise under the recorded commands. "
+        "The held-out objective (early stopping, lr schedule) is then the same sum on held-out starts. None = the "
+        "paper's ELBO alone; not the paper's objective, so hashed only when set.")
+    path_horizon_s: float = Field(5.0, gt=0, description="Seconds of recorded motion each path-loss start is "
+                                  "rolled out over (the planner's horizon: 5 s).")
+    path_start_every_s: float = Field(0.5, gt=0, description="Spacing of the path-loss starts along each episode.")
+    path_starts: int = Field(256, ge=1, description="Path-loss starts drawn per optimiser step (split across the "
+                             "shards like the windows).")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
     plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],
@@ -149,6 +160,8 @@ class FitLatentConfig(StrictModel):
     def _selection_needs_open_loop(self) -> "FitLatentConfig":
         if self.select_on == "root_err_5s" and self.open_loop_every is None:
             raise ValueError("select_on 'root_err_5s' needs open_loop_every (how often to compute it)")
+        if self.path_loss_weight is not None and self.model != DISH:
+            raise ValueError(f"path_loss_weight is for the DISH model only (this fit is {self.model!r})")
         return self
 
 

@@ -53,8 +53,20 @@ def _shard_bounds(B: int, n: int) -> np.ndarray:
     return np.linspace(0, B, n + 1).astype(int)
 
 
-def _shard(batch: Any, sl: slice) -> Any:
-    return type(batch)(batch.xn[sl], batch.h[sl], batch.a_n[sl])
+def _shard(batch: Any, bounds: np.ndarray, i: int) -> Any:
+    """Shard i of a batch: windows bounds[i]:bounds[i+1] and, when the batch carries path-loss starts,
+    the same share of them, with the path weight rescaled so that the shards' window-weighted sum of
+    losses is the whole batch's loss (`_local` weights shard i by its share of the windows)."""
+    B = int(bounds[-1])
+    sl = slice(int(bounds[i]), int(bounds[i + 1]))
+    path = getattr(batch, "path", None)
+    if path is None:
+        return type(batch)(batch.xn[sl], batch.h[sl], batch.a_n[sl])
+    P, n = len(path), len(bounds) - 1
+    pb = _shard_bounds(P, n)
+    p_share, w_share = (int(pb[i + 1]) - int(pb[i])) / P, (sl.stop - sl.start) / B
+    return type(batch)(batch.xn[sl], batch.h[sl], batch.a_n[sl], path.subset(slice(int(pb[i]), int(pb[i + 1]))),
+                       batch.path_weight * p_share / w_share)
 
 
 def _local(model: InternalModel, batch: Any, gen: torch.Generator, w: float) -> tuple[float, dict[str, float]]:
@@ -88,9 +100,8 @@ class ShardedStep:
 
         def work(i: int) -> tuple[float, dict[str, float], float]:
             torch.set_flush_denormal(self.flush_denormal)  # per thread (MXCSR); see `fit`
-            sl = slice(int(bounds[i]), int(bounds[i + 1]))
-            w = (sl.stop - sl.start) / B
-            loss, stats = _local(model, _shard(batch, sl), torch.Generator().manual_seed(int(seeds[i])), w)
+            w = (int(bounds[i + 1]) - int(bounds[i])) / B
+            loss, stats = _local(model, _shard(batch, bounds, i), torch.Generator().manual_seed(int(seeds[i])), w)
             return loss, stats, w
 
         return _combine(list(self.pool.map(work, range(n))))
@@ -103,15 +114,19 @@ class ShardedStep:
 
 def _combine(out: list[tuple[float, dict[str, float], float]]) -> tuple[float, dict[str, float]]:
     total = sum(l * w for l, _, w in out)
-    stats = {k: sum(st[k] * w for _, st, w in out) for k in out[0][1]}
+    keys = list(dict.fromkeys(k for _, st, _ in out for k in st))
+    # a statistic some shards lack (a shard with no path-loss starts) is the mean of those that have it
+    stats = {k: sum(st[k] * w for _, st, w in out if k in st) / sum(w for _, st, w in out if k in st) for k in keys}
     return total, stats
 
 
 def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_denormal: bool,
                   matmul_precision: str | None = None) -> None:
-    """A worker process: per message (xn, h, a_n, seed, w), the loss of that shard and its gradient
+    """A worker process: per message (xn, h, a_n, path-loss starts' arrays or None, path weight, seed,
+    w), the loss of that shard and its gradient
     times w written into `grad` (flat, shared); replies (loss, stats, which parameters have a
     gradient) or ('error', text). It computes with the parent's matmul precision."""
+    from dishctl.latent.pathloss import PathStarts
     from dishctl.latent.train import Batch
 
     torch.set_num_threads(1)
@@ -128,10 +143,11 @@ def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_den
         if msg is None:
             return
         try:
-            xn, h, a_n, seed, w = msg
+            xn, h, a_n, path, path_weight, seed, w = msg
             for p in params:
                 p.grad = None
-            batch = Batch(torch.from_numpy(xn), torch.from_numpy(h), torch.from_numpy(a_n))
+            batch = Batch(torch.from_numpy(xn), torch.from_numpy(h), torch.from_numpy(a_n),
+                          PathStarts.from_arrays(path) if path is not None else None, float(path_weight))
             loss, stats = _local(model, batch, torch.Generator().manual_seed(int(seed)), float(w))
             off, has = 0, []
             for p in params:
@@ -204,12 +220,12 @@ class ProcessShardedStep:
         bounds = _shard_bounds(B, n)
         ws = [(int(bounds[i + 1]) - int(bounds[i])) / B for i in range(n)]
         for i in range(1, n):
-            sl = slice(int(bounds[i]), int(bounds[i + 1]))
-            sh = _shard(batch, sl)
-            self._send(i - 1, (sh.xn.numpy(), sh.h.numpy(), sh.a_n.numpy(), seeds[i], ws[i]))
+            sh = _shard(batch, bounds, i)
+            path = getattr(sh, "path", None)
+            self._send(i - 1, (sh.xn.numpy(), sh.h.numpy(), sh.a_n.numpy(), path.arrays() if path is not None else None,
+                               getattr(sh, "path_weight", 0.0), seeds[i], ws[i]))
         torch.set_flush_denormal(self.flush_denormal)
-        sl0 = slice(int(bounds[0]), int(bounds[1]))
-        out = [(*_local(model, _shard(batch, sl0), torch.Generator().manual_seed(int(seeds[0])), ws[0]), ws[0])]
+        out = [(*_local(model, _shard(batch, bounds, 0), torch.Generator().manual_seed(int(seeds[0])), ws[0]), ws[0])]
         params = list(model.parameters())
         for i in range(1, n):
             loss, stats, has = self._recv(i - 1)

@@ -30,6 +30,7 @@ from dishctl.latent.apiae import DishModel
 from dishctl.latent.base import InternalModel
 from dishctl.latent.config import FitLatentConfig
 from dishctl.latent.io import ModelMeta
+from dishctl.latent.pathloss import PathStarts, held_path_metrics, path_starts
 from dishctl.latent.rollouts import EpisodeSequence, WindowSet
 from dishctl.latent.shards import ShardedStep, StepFn, make_step, mkldnn_matmul_flags  # noqa: F401  (ShardedStep: re-exported)
 from dishctl.registry import DISH, MODELS
@@ -39,11 +40,15 @@ ProgressFn = Callable[..., None]
 
 @dataclass
 class Batch:
-    """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a)."""
+    """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a); with
+    `fit_latent.path_loss_weight`, the path-loss starts of the step and the weight of their loss
+    (`dishctl.latent.pathloss`; DISH's `loss` adds path_weight times their path MSE)."""
 
     xn: Tensor
     h: Tensor
     a_n: Tensor
+    path: PathStarts | None = None
+    path_weight: float = 0.0
 
 
 class WindowTensors:
@@ -111,10 +116,13 @@ def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: i
     return {k: (math.sqrt(v) if "rms" in k else v) for k, v in acc.items()}
 
 
-def held_objective(model_kind: str, row: dict[str, float]) -> float:
+def held_objective(model_kind: str, row: dict[str, float], path_loss_weight: float | None = None) -> float:
     """The held-out quantity early stopping and the lr schedule minimise: minus the ELBO for DISH
-    (nats/window), the held-out training loss for the baselines (their appendix losses)."""
-    return -row["held_elbo"] if model_kind == DISH else row["held_loss"]
+    (nats/window), plus `path_loss_weight` times the held-out path MSE when the fit adds the path
+    loss; the held-out training loss for the baselines (their appendix losses)."""
+    if model_kind != DISH:
+        return row["held_loss"]
+    return -row["held_elbo"] + (path_loss_weight * row["held_path_mse"] if path_loss_weight else 0.0)
 
 
 @dataclass
@@ -160,14 +168,16 @@ def matmul_precision(mode: str):
 def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None = None,
         checkpoint: str | Path | None = None, model: InternalModel | None = None,
         scalars: Callable[[dict[str, float]], None] | None = None,
-        episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
+        episodes: Sequence[EpisodeSequence] | None = None,
+        train_episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
     """Fit cfg.model on `train` until the held-out objective stops improving, evaluating on `held`.
 
     `model`: start from these weights and this normalisation (a warm start) instead of a fresh
     model. Resumes from `checkpoint` if it exists (the resumed run continues the same schedule).
     `scalars` is called with every row of the curve as it is made (e.g. a `dishctl.tblog.ScalarLog`).
     `episodes`: the held-out episodes of the open-loop root error (`cfg.open_loop_every`,
-    `cfg.select_on = 'root_err_5s'`).
+    `cfg.select_on = 'root_err_5s'`) and, with `cfg.path_loss_weight`, of the held-out path loss;
+    `train_episodes`: the training episodes the path loss is fitted on (`dishctl.latent.pathloss`).
 
     Subnormal floats are flushed to zero while fitting: the particle weights put gradients of
     1e-38 and below on most particles, x86 CPUs compute on subnormals many times slower, and
@@ -175,7 +185,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     torch.set_flush_denormal(True)
     try:
         with matmul_precision(cfg.matmul_precision):
-            return _fit(train, held, cfg, progress, checkpoint, model, scalars, episodes)
+            return _fit(train, held, cfg, progress, checkpoint, model, scalars, episodes, train_episodes)
     finally:
         torch.set_flush_denormal(False)  # torch's (and the CPU's) default
 
@@ -188,7 +198,8 @@ def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
 def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: ProgressFn | None,
          checkpoint: str | Path | None, model: InternalModel | None,
          scalars: Callable[[dict[str, float]], None] | None = None,
-         episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
+         episodes: Sequence[EpisodeSequence] | None = None,
+         train_episodes: Sequence[EpisodeSequence] | None = None) -> FitResult:
     _check_windows(train, cfg, "training windows")
     if cfg.open_loop_every is not None and not episodes:
         raise DataError("fit_latent.open_loop_every needs held-out episodes for the open-loop root error")
@@ -204,6 +215,7 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     train = _cap_training_windows(train, cfg)
     tr = WindowTensors(train, model, device)
     ho = WindowTensors(_held_out_sample(held, cfg), model, device)
+    paths = _path_starts(cfg, model, train_episodes, episodes)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     curve, prog, best_state = _resume(ckpt, model, opt, gen, cfg)
@@ -216,13 +228,14 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     try:
         for epoch in range(start_epoch, cfg.epochs):
             _schedule_lr(opt, prog, cfg, epoch)
-            row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device)
+            row = _train_epoch(model, tr, opt, sharded, gen, B, cfg, epoch, device, paths[0])
             row["lr"] = prog.lr
             last = epoch + 1 == cfg.epochs
             over_time = _over_time(cfg, t_start)
             converged = False
             if _evaluation_due(cfg, epoch, start_epoch, last, over_time):
-                best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state, episodes)
+                best_state, converged = _evaluate_and_judge(model, ho, cfg, row, prog, epoch, best_state, episodes,
+                                                            paths[1])
             curve.append(row)
             if scalars is not None:
                 scalars(row)
@@ -239,8 +252,28 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     if best_state is not None and (cfg.early_stop_patience is not None or cfg.select_on != "objective"):
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
+    if paths[1] is not None:
+        final.update(held_path_metrics(model, paths[1]))
     metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))
     return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+
+
+def _path_starts(cfg: FitLatentConfig, model: InternalModel, train_episodes: Sequence[EpisodeSequence] | None,
+                 held_episodes: Sequence[EpisodeSequence] | None) -> tuple[PathStarts | None, PathStarts | None]:
+    """(training, held-out) starts of the path loss, in the model's normalisation; (None, None)
+    without `cfg.path_loss_weight`."""
+    if cfg.path_loss_weight is None:
+        return None, None
+    if model.kind != DISH:
+        raise DataError(f"fit_latent.path_loss_weight is for the DISH model only, not {model.kind!r}")
+    out = []
+    for what, eps in (("training", train_episodes), ("held-out", held_episodes)):
+        p = path_starts(eps or (), model, cfg.apiae.K, cfg.path_horizon_s, cfg.path_start_every_s)
+        if p is None:
+            raise DataError(f"fit_latent.path_loss_weight: no {what} episode is long enough for a "
+                            f"{cfg.path_horizon_s:g} s path after {cfg.apiae.K} frames of history")
+        out.append(p.to(cfg.device))
+    return out[0], out[1]
 
 
 def _set_threads(cfg: FitLatentConfig) -> int:
@@ -353,9 +386,11 @@ def _resume(ckpt: Path | None, model: InternalModel, opt: torch.optim.Optimizer,
 
 
 def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optimizer, sharded: StepFn,
-                 gen: torch.Generator, B: int, cfg: FitLatentConfig, epoch: int, device: str) -> dict[str, float]:
-    """One pass over the training windows in full batches of B (a non-finite batch is skipped);
-    the curve row with the mean training statistics and the throughput."""
+                 gen: torch.Generator, B: int, cfg: FitLatentConfig, epoch: int, device: str,
+                 paths: PathStarts | None = None) -> dict[str, float]:
+    """One pass over the training windows in full batches of B (a non-finite batch is skipped), each
+    with `cfg.path_starts` path-loss starts drawn at random when `paths` is given; the curve row with
+    the mean training statistics and the throughput."""
     t0 = time.perf_counter()
     n = len(tr)
     perm = torch.randperm(n, generator=gen)
@@ -363,6 +398,9 @@ def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optim
     steps = skipped = 0
     for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
         batch = tr.batch(perm[i:i + B].to(device))
+        if paths is not None:
+            pick = torch.randint(0, len(paths), (cfg.path_starts,), generator=gen)
+            batch.path, batch.path_weight = paths.subset(pick.to(device)), float(cfg.path_loss_weight or 0.0)
         opt.zero_grad(set_to_none=True)
         loss, stats = sharded(model, batch, gen)
         if not math.isfinite(loss):
@@ -399,15 +437,17 @@ def open_loop_row(model: InternalModel, episodes: Sequence[EpisodeSequence], cfg
 def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentConfig, row: dict[str, float],
                         prog: _Progress, epoch: int, best_state: dict[str, Tensor] | None,
                         episodes: Sequence[EpisodeSequence] | None = None,
-                        ) -> tuple[dict[str, Tensor] | None, bool]:
+                        held_paths: PathStarts | None = None) -> tuple[dict[str, Tensor] | None, bool]:
     """Add the held-out metrics to `row` (and the open-loop root error when due); keep the weights
     when the selection metric (`cfg.select_on`) improved; step the plateau schedule when the held-out
     objective did not; (best weights, converged by early stopping)."""
     row.update({f"held_{k}": v for k, v in evaluate(model, ho, seed=cfg.seed + 12345).items()})
+    if held_paths is not None:
+        row.update({f"held_{k}": v for k, v in held_path_metrics(model, held_paths).items()})
     if cfg.open_loop_every is not None and episodes and prog.n_evals % cfg.open_loop_every == 0:
         row.update(open_loop_row(model, episodes, cfg))
     prog.n_evals += 1
-    obj = held_objective(cfg.model, row)
+    obj = held_objective(cfg.model, row, cfg.path_loss_weight)
     if math.isnan(prog.best_obj):  # a checkpoint from before best_obj: `best` was the objective's
         prog.best_obj = prog.best if cfg.select_on == "objective" else math.inf
     if _improves(obj, prog.best_obj, cfg.early_stop_min_delta):

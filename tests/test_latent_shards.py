@@ -3,6 +3,8 @@ update reaches the workers, a failing worker is one clear error, and no worker o
 
 from __future__ import annotations
 
+import shlex
+
 import numpy as np
 import pytest
 import torch
@@ -180,6 +182,16 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     assert hashed(["fit_latent.path_horizon_s=5.0", "fit_latent.path_starts=256",
                    "fit_latent.path_start_every_s=0.5"]) == shipped["config_hash"]
     assert hashed(["fit_latent.path_loss_weight=3000"]) != shipped["config_hash"]
+    # the shipped path-loss fit (run pl3k) stays up to date under its recorded command
+    pl3k = ArtifactStore(repo / "artifacts").get("pl3k/iter-2/fit-latent-dish", check=False).manifest
+    words = shlex.split(pl3k["command"])
+    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
+    assert any(x.startswith("fit_latent.path_loss_weight=") for x in sets)
+    cfg = load_run_config(repo / "configs" / "humanoid.yaml", ["run=pl3k", *sets])
+    ctx = make_ctx(fit_latent.STAGE, cfg, ArtifactStore(repo / "artifacts"), 2,
+                   {"model": "dish", "rollouts": None, "init": None})
+    ctx.found = {}
+    assert config_hash(fit_latent._prepare(ctx).config) == pl3k["config_hash"]
 
 
 def _make_in_daemon(q):

@@ -114,7 +114,7 @@ def data():
 
 
 def _cfg(**kw):
-    base = dict(model="dish", apiae=APIAEConfig(K=6, L=8, R=2), epochs=20, batch_size=16, eval_every=10,
+    base = dict(model="dish", apiae=APIAEConfig(K=6, L=8, R=2), epochs=12, batch_size=16, eval_every=6,
                 eval_windows=64, lr=1e-2, num_threads=1, seed=0, early_stop_patience=None, path_horizon_s=2.0,
                 path_starts=32)
     base.update(kw)

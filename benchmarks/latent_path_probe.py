@@ -42,6 +42,7 @@ import time
 import numpy as np
 import torch
 
+from dishctl.latent import pathloss
 from dishctl.latent.quality import open_loop_root_error
 from dishctl.latent.rollouts import read_attrs, read_episodes, read_windows
 from dishctl.store import ArtifactStore
@@ -73,30 +74,17 @@ def pf_states(model, xh, hh, gen):
 
 
 def det_state(model, xh, hh):
-    """(M, 1, n_z): q0's mean at the first frame, stepped through the history under the recorded
-    commands plus the inference net's feed-forward controls (no noise, no particles)."""
-    mu0, _, uff = model.inf(model.normalise(xh))  # hh: (M, K, n_h), the last command unused
-    z = mu0
-    for k in range(K - 1):
-        z = model.dyn.euler(z, model.cfg.command_scale * hh[:, k] + uff[:, k], model.dt)
-    return z.unsqueeze(1)
+    """(M, 1, n_z): `dishctl.latent.pathloss.det_state` (q0's mean at the first frame, stepped through the
+    history under the recorded commands plus the inference net's feed-forward controls), as one particle."""
+    return pathloss.det_state(model, model.normalise(xh), hh).unsqueeze(1)
 
 
 def rollout(model, z0, hs, p0):
-    """Particle-mean planar positions (M, S, 2) after steps 1..S, differentiable in model.dyn."""
+    """Particle-mean planar positions (M, S, 2) after steps 1..S, differentiable in model.dyn:
+    `dishctl.latent.pathloss.rollout_positions` of every particle, averaged."""
     M, n = z0.shape[:2]
-    z = z0.reshape(M * n, -1)
-    X, Y, yaw = (p0[:, i].repeat_interleave(n) for i in range(3))
-    out = []
-    for k in range(S):
-        rm = model.root_motion(z)  # (v_fwd, v_left, yaw_rate); heading before the step, as quality does
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        X = X + (c * rm[:, 0] - s * rm[:, 1]) * model.dt
-        Y = Y + (s * rm[:, 0] + c * rm[:, 1]) * model.dt
-        yaw = yaw + rm[:, 2] * model.dt
-        z = model.step(z, hs[:, k].repeat_interleave(n, 0), None)
-        out.append(torch.stack([X, Y], -1).view(M, n, 2).mean(1))
-    return torch.stack(out, 1)
+    pos = pathloss.rollout_positions(model, z0.reshape(M * n, -1), hs.repeat_interleave(n, 0), p0.repeat_interleave(n, 0))
+    return pos.view(M, n, -1, 2).mean(1)
 
 
 def held_elbo(model, path, held):

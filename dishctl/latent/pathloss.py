@@ -104,24 +104,29 @@ def det_state(model: Any, xn: Tensor, hh: Tensor) -> Tensor:
 
 def rollout_positions(model: Any, z: Tensor, hs: Tensor, p0: Tensor) -> Tensor:
     """Planar root positions (M, S, 2) after steps 1..S of the noiseless latent rollout from z (M, n_z)
-    under the commands hs (M, S, n_h), from the pose p0 (M, 3), in the feature set's order."""
-    X, Y, yaw = p0[:, 0], p0[:, 1], p0[:, 2]
+    under the commands hs (M, S, n_h), from the pose p0 (M, 3), in the feature set's order.
+
+    Only the latent steps are a loop: the S states are decoded in one batched `root_motion` call and
+    integrated with cumulative sums, so a step of the fit runs a few dozen ops for the path, not a
+    few per step of it (the same sums as the step-by-step integration, to float rounding)."""
     after = bool(model.meta.step_motion)
-    out = []
-    for k in range(hs.shape[1]):
+    S = hs.shape[1]
+    states = []
+    for k in range(S if after else S - 1):
+        if not after:  # instantaneous features: the motion at the state before each step
+            states.append(z)
+        z = model.step(z, hs[:, k], None)
         if after:  # '*_step' features: the step's mean root motion, read at the frame after it
-            z = model.step(z, hs[:, k], None)
-        rm = model.root_motion(z)
-        if after:
-            yaw = yaw + rm[:, 2] * model.dt
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        X = X + (c * rm[:, 0] - s * rm[:, 1]) * model.dt
-        Y = Y + (s * rm[:, 0] + c * rm[:, 1]) * model.dt
-        if not after:
-            yaw = yaw + rm[:, 2] * model.dt
-            z = model.step(z, hs[:, k], None)
-        out.append(torch.stack([X, Y], -1))
-    return torch.stack(out, 1)
+            states.append(z)
+    if not after:
+        states.append(z)
+    rm = model.root_motion(torch.stack(states, 1)) * model.dt  # (M, S, 3) per-step increments
+    turned = p0[:, 2:3] + torch.cumsum(rm[..., 2], 1)  # heading after each step
+    # '*_step' sets move along the heading after the step's turn, instantaneous ones before it
+    yaw = turned if after else torch.cat([p0[:, 2:3], turned[:, :-1]], 1)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    dxy = torch.stack([c * rm[..., 0] - s * rm[..., 1], s * rm[..., 0] + c * rm[..., 1]], -1)
+    return p0[:, None, :2] + torch.cumsum(dxy, 1)
 
 
 def path_sq_error(model: Any, p: PathStarts) -> Tensor:

@@ -2,6 +2,7 @@
 artifacts/reference/README.md: a config setting added later is hashed only when set off the value
 the artifacts behaved as (`dishctl.configio.drop_at_defaults`), so adding it does not turn them stale."""
 
+import shlex
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,7 @@ from dishctl.config import load_run_config
 from dishctl.configio import config_hash
 from dishctl.store import ArtifactStore
 from stages import evaluate, imitate, navigate
-from stages._common import make_ctx, prepare
+from stages._common import make_ctx, prepare, status
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -59,3 +60,26 @@ def test_the_geodesic_goal_distance_is_an_artifact_beside_the_paper_s_reward():
     assert navigate._key(cfg, 2, opts).id == "reference/iter-2/navigate-cluttered-particle-dish"
     geo = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", "navigate.goal_distance=geodesic"])
     assert navigate._key(geo, 2, opts).id == "reference/iter-2/navigate-cluttered-particle-dish-geodesic"
+
+
+#: the run plref (iteration 2 remade on the path-loss DISH model): its policy and its trajectory following
+#: stay up to date, inputs and all, under the commands their manifests record
+PLREF = [(imitate, "plref/iter-2/imitate"), (evaluate, "plref/iter-2/evaluate")]
+
+
+@pytest.mark.parametrize("stage, aid", PLREF, ids=[c[1] for c in PLREF])
+def test_the_shipped_plref_iteration_2_is_current_under_its_recorded_command(stage, aid):
+    store = ArtifactStore(REPO / "artifacts")
+    shipped = store.get(aid, check=False)
+    words = shlex.split(shipped.manifest["command"])
+    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
+    opts = {k[2:]: v for k, v in zip(words, words[1:]) if k in ("--init", "--policy")}
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=plref", *sets])
+    ctx = make_ctx(stage.STAGE, cfg, store, 2, opts)
+    prep = prepare(ctx)
+    assert config_hash(prep.config) == shipped.manifest["config_hash"]
+    found, why = status(ctx, prep)
+    assert why is None and found is not None and found.id == aid, why
+    # the policy was trained with plref's own iteration-1 model commanding h in its workers
+    if stage is imitate:
+        assert [i["id"] for i in shipped.manifest["inputs"]] == ["reference/iter-1/imitate", "plref/iter-1/fit-latent-dish"]

@@ -111,15 +111,12 @@ def rollout_positions(model: Any, z: Tensor, hs: Tensor, p0: Tensor) -> Tensor:
     few per step of it (the same sums as the step-by-step integration, to float rounding)."""
     after = bool(model.meta.step_motion)
     S = hs.shape[1]
-    states = []
-    for k in range(S if after else S - 1):
-        if not after:  # instantaneous features: the motion at the state before each step
-            states.append(z)
-        z = model.step(z, hs[:, k], None)
-        if after:  # '*_step' features: the step's mean root motion, read at the frame after it
-            states.append(z)
-    if not after:
-        states.append(z)
+    zs = [z]
+    for k in range(S if after else S - 1):  # the last step's state is read only by the '*_step' sets
+        zs.append(model.step(zs[-1], hs[:, k], None))
+    # '*_step' features: the step's mean root motion, read at the frame after it; instantaneous ones:
+    # the motion at the state before each step
+    states = zs[1:] if after else zs
     rm = model.root_motion(torch.stack(states, 1)) * model.dt  # (M, S, 3) per-step increments
     turned = p0[:, 2:3] + torch.cumsum(rm[..., 2], 1)  # heading after each step
     # '*_step' sets move along the heading after the step's turn, instantaneous ones before it

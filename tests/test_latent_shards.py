@@ -151,7 +151,9 @@ def test_a_fit_in_processes_matches_the_fit_in_threads(tmp_path):
 
 def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     """shard_workers is an execution choice (not hashed); apiae.likelihood_weight / command_scale and
-    the path loss's settings are hashed only when set off their defaults, so the shipped reference fit keeps its identity."""
+    the path loss's settings are hashed only when set off their defaults, so a shipped fit of the paper's
+    ELBO alone (run refconv) keeps its identity, and the shipped path-loss fits (the reference's own, and
+    pl3k's) stay up to date under the commands their manifests record."""
     from pathlib import Path
 
     from dishctl.config import load_run_config
@@ -161,37 +163,33 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     from stages._common import make_ctx
 
     repo = Path(__file__).resolve().parent.parent
-    shipped = ArtifactStore(repo / "artifacts").get("reference/iter-2/fit-latent-dish", check=False).manifest
-    # its command (artifacts/reference/README.md)
-    base = ["run=reference", "fit_latent.apiae.noise_dt=10", "fit_latent.open_loop_every=1",
-            "fit_latent.select_on=root_err_5s", "fit_latent.early_stop_on=objective", "fit_latent.early_stop_patience=8",
-            "fit_latent.early_stop_min_delta=0.002", "fit_latent.num_threads=2", "fit_latent.lr=1.25e-4",
-            "fit_latent.max_seconds=1500"]
+    store = ArtifactStore(repo / "artifacts")
 
-    def hashed(extra):
-        cfg = load_run_config(repo / "configs" / "humanoid.yaml", base + extra)
-        ctx = make_ctx(fit_latent.STAGE, cfg, ArtifactStore(repo / "artifacts"), 2,
-                       {"model": "dish", "rollouts": None, "init": None})
+    def recorded(aid):
+        m = store.get(aid, check=False).manifest
+        words = shlex.split(m["command"])
+        return m, [v for k, v in zip(words, words[1:]) if k == "--set"]
+
+    def hashed(run, iteration, sets):
+        cfg = load_run_config(repo / "configs" / "humanoid.yaml", [f"run={run}", *sets])
+        ctx = make_ctx(fit_latent.STAGE, cfg, store, iteration, {"model": "dish", "rollouts": None, "init": None})
         ctx.found = {}
         return config_hash(fit_latent._prepare(ctx).config)
 
-    assert hashed([]) == hashed(["fit_latent.shard_workers=threads"]) == shipped["config_hash"]
-    assert hashed(["fit_latent.apiae.likelihood_weight=1.0", "fit_latent.apiae.command_scale=1.0"]) == shipped["config_hash"]
-    assert hashed(["fit_latent.apiae.likelihood_weight=0.1"]) != shipped["config_hash"]
-    assert hashed(["fit_latent.apiae.command_scale=2.0"]) != shipped["config_hash"]
-    assert hashed(["fit_latent.path_horizon_s=5.0", "fit_latent.path_starts=256",
-                   "fit_latent.path_start_every_s=0.5"]) == shipped["config_hash"]
-    assert hashed(["fit_latent.path_loss_weight=3000"]) != shipped["config_hash"]
-    # the shipped path-loss fit (run pl3k) stays up to date under its recorded command
-    pl3k = ArtifactStore(repo / "artifacts").get("pl3k/iter-2/fit-latent-dish", check=False).manifest
-    words = shlex.split(pl3k["command"])
-    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
-    assert any(x.startswith("fit_latent.path_loss_weight=") for x in sets)
-    cfg = load_run_config(repo / "configs" / "humanoid.yaml", ["run=pl3k", *sets])
-    ctx = make_ctx(fit_latent.STAGE, cfg, ArtifactStore(repo / "artifacts"), 2,
-                   {"model": "dish", "rollouts": None, "init": None})
-    ctx.found = {}
-    assert config_hash(fit_latent._prepare(ctx).config) == pl3k["config_hash"]
+    elbo, base = recorded("refconv/iter-1/fit-latent-dish")
+    assert not any(x.startswith("fit_latent.path_loss_weight=") for x in base)
+    h = elbo["config_hash"]
+    assert hashed("refconv", 1, base) == hashed("refconv", 1, [*base, "fit_latent.shard_workers=threads"]) == h
+    assert hashed("refconv", 1, [*base, "fit_latent.apiae.likelihood_weight=1.0", "fit_latent.apiae.command_scale=1.0"]) == h
+    assert hashed("refconv", 1, [*base, "fit_latent.apiae.likelihood_weight=0.1"]) != h
+    assert hashed("refconv", 1, [*base, "fit_latent.apiae.command_scale=2.0"]) != h
+    assert hashed("refconv", 1, [*base, "fit_latent.path_horizon_s=5.0", "fit_latent.path_starts=256",
+                                 "fit_latent.path_start_every_s=0.5"]) == h
+    assert hashed("refconv", 1, [*base, "fit_latent.path_loss_weight=3000"]) != h
+    for run, iteration in (("reference", 1), ("reference", 2), ("pl3k", 2)):
+        m, sets = recorded(f"{run}/iter-{iteration}/fit-latent-dish")
+        assert any(x.startswith("fit_latent.path_loss_weight=") for x in sets)
+        assert hashed(run, iteration, sets) == m["config_hash"]
 
 
 def _make_in_daemon(q):

@@ -15,11 +15,16 @@ from stages._common import make_ctx, prepare, status
 
 REPO = Path(__file__).resolve().parent.parent
 
-CASES = [
-    (imitate, 2, ["imitate.total_samples=1000000", "imitate.max_wall_s=1500"], "reference/iter-2/imitate"),
-    (evaluate, 1, ["evaluate.models=[dish,shs,sas,zaz]", "evaluate.episodes=10"], "reference/iter-1/evaluate"),
-    (evaluate, 2, ["evaluate.models=[dish]", "evaluate.iterations=[1,2]", "evaluate.episodes=10"], "reference/iter-2/evaluate"),
-]
+def recorded(aid: str) -> tuple[list[str], dict[str, str]]:
+    """The --set values and the --init / --policy options of the command a shipped artifact's manifest records."""
+    words = shlex.split(ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["command"])
+    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
+    return sets, {k[2:]: v for k, v in zip(words, words[1:]) if k in ("--init", "--policy")}
+
+
+#: the reference's policy of iteration 2 and its two trajectory-following artifacts
+CASES = [(imitate, 2, "reference/iter-2/imitate"), (evaluate, 1, "reference/iter-1/evaluate"),
+         (evaluate, 2, "reference/iter-2/evaluate")]
 
 
 def _hash(stage, iteration, sets, opts=None):
@@ -28,13 +33,24 @@ def _hash(stage, iteration, sets, opts=None):
     return config_hash(prepare(make_ctx(stage.STAGE, cfg, store, iteration, opts or {})).config)
 
 
-@pytest.mark.parametrize("stage, iteration, sets, aid", CASES, ids=[c[3] for c in CASES])
-def test_the_shipped_artifact_is_current_and_a_new_setting_hashes_only_when_set(stage, iteration, sets, aid):
-    shipped = ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["config_hash"]
-    assert _hash(stage, iteration, sets) == shipped
+@pytest.mark.parametrize("stage, iteration, aid", CASES, ids=[c[2] for c in CASES])
+def test_the_shipped_artifact_is_current_and_a_new_setting_hashes_only_when_set(stage, iteration, aid):
+    store = ArtifactStore(REPO / "artifacts")
+    shipped = store.get(aid, check=False)
+    sets, opts = recorded(aid)
+    h = shipped.manifest["config_hash"]
+    assert _hash(stage, iteration, sets, opts) == h
     key = "command_planner.planner" if stage is imitate else "evaluate.planner"
-    assert _hash(stage, iteration, [*sets, f"{key}.select=mean"]) == shipped
-    assert _hash(stage, iteration, [*sets, f"{key}.select=mode"]) != shipped
+    assert _hash(stage, iteration, [*sets, f"{key}.select=mean"], opts) == h
+    assert _hash(stage, iteration, [*sets, f"{key}.select=mode"], opts) != h
+    # and it is up to date with its inputs as they are shipped (the policy with the iteration-1 model
+    # that commanded its h, the evaluation with the policies and models it ran)
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", *sets])
+    ctx = make_ctx(stage.STAGE, cfg, store, iteration, opts)
+    found, why = status(ctx, prepare(ctx))
+    assert why is None and found is not None and found.id == aid, why
+    if stage is imitate:  # trained with the reference's own iteration-1 model commanding h
+        assert "reference/iter-1/fit-latent-dish" in [i["id"] for i in shipped.manifest["inputs"]]
 
 
 NAV = [(1, "bugtrap", "particle", "dish"), (1, "bugtrap", "greedy", "shs"), (1, "cluttered", "particle", "shs"),
@@ -71,9 +87,7 @@ PLREF = [(imitate, "plref/iter-2/imitate"), (evaluate, "plref/iter-2/evaluate")]
 def test_the_shipped_plref_iteration_2_is_current_under_its_recorded_command(stage, aid):
     store = ArtifactStore(REPO / "artifacts")
     shipped = store.get(aid, check=False)
-    words = shlex.split(shipped.manifest["command"])
-    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
-    opts = {k[2:]: v for k, v in zip(words, words[1:]) if k in ("--init", "--policy")}
+    sets, opts = recorded(aid)
     cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=plref", *sets])
     ctx = make_ctx(stage.STAGE, cfg, store, 2, opts)
     prep = prepare(ctx)

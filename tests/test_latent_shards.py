@@ -33,6 +33,14 @@ def _grads(model) -> list[torch.Tensor]:
     return [p.grad.clone() for p in model.parameters()]
 
 
+def _assert_same_gradient(got, want, rtol: float = 1e-4, atol: float = 1e-7) -> None:
+    """Each parameter's gradient equals `want`'s up to fp32 summation order: the norm of the difference
+    within rtol of the norm of the gradient (elementwise, an element near zero in a tensor of scale 1e-2
+    can differ by 1e-5 between two summation orders of a stochastic objective on some CPUs)."""
+    for a, b in zip(got, want):
+        assert float((a - b).norm()) <= rtol * float(b.norm()) + atol * b.numel() ** 0.5, (float((a - b).norm()), float(b.norm()))
+
+
 def test_processes_give_the_threads_gradient_and_follow_the_optimiser():
     torch.manual_seed(0)
     model = DishModel(APIAEConfig(K=5, L=8, R=2), META, seed=0)  # stochastic: the shard seeds must match
@@ -46,8 +54,7 @@ def test_processes_give_the_threads_gradient_and_follow_the_optimiser():
         loss_p, stats_p = procs(model, batch, _gen(3))
         assert loss_p == pytest.approx(loss_t, rel=1e-5)
         assert stats_p.keys() == stats_t.keys()
-        for a, p in zip(g_t, model.parameters()):
-            torch.testing.assert_close(p.grad, a, rtol=1e-4, atol=1e-5)
+        _assert_same_gradient([p.grad for p in model.parameters()], g_t)
         # an optimiser step in this process is what the worker computes with next
         opt = torch.optim.SGD(model.parameters(), lr=0.1)
         opt.step()
@@ -59,8 +66,10 @@ def test_processes_give_the_threads_gradient_and_follow_the_optimiser():
     model.zero_grad(set_to_none=True)
     loss_t2, _ = ShardedStep(2)(model, batch, _gen(4))
     assert loss_p2 == pytest.approx(loss_t2, rel=1e-5) and loss_p2 != pytest.approx(loss_t, rel=1e-6)
-    for a, p in zip(g_p2, model.parameters()):
-        torch.testing.assert_close(p.grad, a, rtol=1e-4, atol=1e-5)
+    _assert_same_gradient(g_p2, [p.grad for p in model.parameters()])
+    # not vacuous: the gradient before the step is far outside that tolerance of the one after it
+    with pytest.raises(AssertionError):
+        _assert_same_gradient(g_t, [p.grad for p in model.parameters()])
 
 
 def test_a_deterministic_loss_adds_up_exactly_across_processes():

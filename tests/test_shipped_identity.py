@@ -15,6 +15,7 @@ from stages._common import make_ctx, prepare, status
 
 REPO = Path(__file__).resolve().parent.parent
 
+
 def recorded(aid: str) -> tuple[list[str], dict[str, str]]:
     """The --set values and the --init / --policy options of the command a shipped artifact's manifest records."""
     words = shlex.split(ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["command"])

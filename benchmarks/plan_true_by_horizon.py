@@ -1,0 +1,122 @@
+"""Where plan-true comes from: the planned-versus-executed error by look-ahead and by direction.
+
+    PYTHONPATH=. .venv/bin/python benchmarks/plan_true_by_horizon.py --run reference --iter 2 \
+        [--iterations 1,2] [--episodes 5] [--out results.json]
+
+Runs the trajectory-following episodes of `dishctl evaluate` (the same env, lead-in, seeds, planner
+and controller as the stage, on the run's shipped policies and DISH models of the named iterations;
+read-only: nothing is written into the store) and splits each plan's error against the executed
+path (plan-true) by how far ahead the planned point lies (k = 1..K_plan model steps) and by its
+direction in the frame of the executed walker at that time:
+
+- along: the planned point ahead (+) or behind (-) the executed one, along the executed heading
+  (the model's pace against the walker's);
+- lateral: to the left (+) or right (-) of it (the model's turn against the walker's).
+
+For each task it prints the RMS plan-true at 1 s, 2 s, 3 s, 5 s ahead, and the mean and RMS of the
+along / lateral parts over all k. A mean lateral offset of the sign of the turn means the model
+predicts a tighter turn than the walker makes (the plan lies inside the executed circle); one
+against it, a wider one. The table's plan-true is the RMS over all k (`dishctl.planning.evaluate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def split_errors(res, model_dt: float) -> dict[str, np.ndarray]:
+    """Per planned point inside the executed span: k, along and lateral error [m] (plan - true, in
+    the executed walker's frame)."""
+    from dishctl.planning.evaluate import _interp_path
+
+    t_true, p_true, yaw_true = res.t, res.poses[:, :2], np.unwrap(res.poses[:, 2])
+    ks, along, lat = [], [], []
+    for pr in res.plans:
+        K = pr.path.shape[0] - 1
+        tk = pr.t + np.arange(1, K + 1) * model_dt
+        inside = tk <= t_true[-1] + 1e-9
+        if not inside.any():
+            continue
+        k = np.arange(1, K + 1)[inside]
+        d = pr.path[1:, :2][inside] - _interp_path(tk[inside], t_true, p_true)
+        yaw = np.interp(tk[inside], t_true, yaw_true)
+        c, s = np.cos(yaw), np.sin(yaw)
+        ks.append(k)
+        along.append(c * d[:, 0] + s * d[:, 1])
+        lat.append(-s * d[:, 0] + c * d[:, 1])
+    if not ks:
+        return {"k": np.zeros(0, int), "along": np.zeros(0), "lateral": np.zeros(0)}
+    return {"k": np.concatenate(ks), "along": np.concatenate(along), "lateral": np.concatenate(lat)}
+
+
+def summarise(parts: list[dict[str, np.ndarray]], model_dt: float) -> dict[str, float]:
+    k = np.concatenate([p["k"] for p in parts])
+    a = np.concatenate([p["along"] for p in parts])
+    b = np.concatenate([p["lateral"] for p in parts])
+    e2 = a * a + b * b
+    out = {"plan_true": float(np.sqrt(e2.mean())), "n_points": int(len(k))}
+    for sec in (1.0, 2.0, 3.0, 5.0):
+        m = k == int(round(sec / model_dt))
+        out[f"at_{sec:g}s"] = float(np.sqrt(e2[m].mean())) if m.any() else float("nan")
+    out.update(along_mean=float(a.mean()), along_rms=float(np.sqrt((a * a).mean())),
+               lateral_mean=float(b.mean()), lateral_rms=float(np.sqrt((b * b).mean())))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", default="reference")
+    ap.add_argument("--iter", type=int, default=2)
+    ap.add_argument("--iterations", default=None, help="comma-separated DISH iterations (default: the stage's)")
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--config", default=str(REPO / "configs" / "humanoid.yaml"))
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+
+    import torch
+
+    from dishctl.config import load_run_config
+    from dishctl.planning.evaluate import humanoid_following
+    from dishctl.store import ArtifactStore
+    from stages import evaluate
+    from stages._common import make_ctx, prepare
+    from stages._inputs import make_env
+
+    sets = [f"run={args.run}", "evaluate.models=[dish]", f"evaluate.episodes={args.episodes}", "evaluate.plots=false"]
+    if args.iterations:
+        sets.append(f"evaluate.iterations=[{args.iterations}]")
+    cfg = load_run_config(args.config, sets)
+    ctx = make_ctx(evaluate.STAGE, cfg, ArtifactStore(REPO / "artifacts"), args.iter, {"policy": None})
+    prepare(ctx)
+    ec = ctx.state["evaluate"]
+    torch.set_num_threads(ec.num_threads)
+    env = make_env(cfg, ec.episode_s + ec.lead_in_s)
+    try:
+        report = humanoid_following(ctx.state["models"], env, ctx.state["policies"], ec)
+    finally:
+        env.close()
+    rows = []
+    for (m, it) in ctx.state["models"]:
+        dt = ctx.state["models"][(m, it)].dt
+        for task in ec.tasks:
+            parts = [split_errors(res, dt) for (mm, tt, e, ii), res in report.results.items() if (mm, tt, ii) == (m, task, it)]
+            rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt)})
+    head = ["iteration", "task", "episodes", "plan_true", "at_1s", "at_2s", "at_3s", "at_5s", "along_mean", "along_rms",
+            "lateral_mean", "lateral_rms"]
+    print(" | ".join(head))
+    for r in rows:
+        print(" | ".join(f"{r[h]:.3f}" if isinstance(r[h], float) else str(r[h]) for h in head))
+    if args.out:
+        Path(args.out).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,7 +1,7 @@
 """Where plan-true comes from: the planned-versus-executed error by look-ahead and by direction.
 
     PYTHONPATH=. .venv/bin/python benchmarks/plan_true_by_horizon.py --run reference --iter 2 \
-        [--iterations 1,2] [--episodes 5] [--out results.json]
+        [--iterations 1,2] [--episodes 5] [--set evaluate.FIELD=VALUE ...] [--out results.json]
 
 Runs the trajectory-following episodes of `dishctl evaluate` (the same env, lead-in, seeds, planner
 and controller as the stage, on the run's shipped policies and DISH models of the named iterations;
@@ -79,6 +79,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--config", default=str(REPO / "configs" / "humanoid.yaml"))
     ap.add_argument("--out", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a config override of the evaluation, e.g. evaluate.controller.apply_sequence=true")
     args = ap.parse_args()
 
     import torch
@@ -93,7 +95,7 @@ def main() -> None:
     sets = [f"run={args.run}", "evaluate.models=[dish]", f"evaluate.episodes={args.episodes}", "evaluate.plots=false"]
     if args.iterations:
         sets.append(f"evaluate.iterations=[{args.iterations}]")
-    cfg = load_run_config(args.config, sets)
+    cfg = load_run_config(args.config, sets + list(args.set))
     ctx = make_ctx(evaluate.STAGE, cfg, ArtifactStore(REPO / "artifacts"), args.iter, {"policy": None})
     prepare(ctx)
     ec = ctx.state["evaluate"]

@@ -3,8 +3,6 @@ update reaches the workers, a failing worker is one clear error, and no worker o
 
 from __future__ import annotations
 
-import shlex
-
 import numpy as np
 import pytest
 import torch
@@ -170,14 +168,14 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     from dishctl.store import ArtifactStore
     from stages import fit_latent
     from stages._common import make_ctx
+    from tests._shipped import recorded_command
 
     repo = Path(__file__).resolve().parent.parent
     store = ArtifactStore(repo / "artifacts")
 
     def recorded(aid):
         m = store.get(aid, check=False).manifest
-        words = shlex.split(m["command"])
-        return m, [v for k, v in zip(words, words[1:]) if k == "--set"]
+        return m, recorded_command(m)[0]
 
     def hashed(run, iteration, sets):
         cfg = load_run_config(repo / "configs" / "humanoid.yaml", [f"run={run}", *sets])

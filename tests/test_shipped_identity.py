@@ -2,7 +2,6 @@
 artifacts/reference/README.md: a config setting added later is hashed only when set off the value
 the artifacts behaved as (`dishctl.configio.drop_at_defaults`), so adding it does not turn them stale."""
 
-import shlex
 from pathlib import Path
 
 import pytest
@@ -12,15 +11,24 @@ from dishctl.configio import config_hash
 from dishctl.store import ArtifactStore
 from stages import evaluate, imitate, navigate
 from stages._common import make_ctx, prepare, status
+from tests._shipped import recorded_command
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-def recorded(aid: str) -> tuple[list[str], dict[str, str]]:
-    """The --set values and the --init / --policy options of the command a shipped artifact's manifest records."""
-    words = shlex.split(ArtifactStore(REPO / "artifacts").get(aid, check=False).manifest["command"])
-    sets = [v for k, v in zip(words, words[1:]) if k == "--set"]
-    return sets, {k[2:]: v for k, v in zip(words, words[1:]) if k in ("--init", "--policy")}
+def _assert_current(stage, iteration: int, aid: str):
+    """The shipped artifact `aid` hashes as its recorded command configures it and is up to date with its
+    inputs as they are shipped (status finds it, not a reason to rerun); returns (manifest, --set values, options)."""
+    store = ArtifactStore(REPO / "artifacts")
+    manifest = store.get(aid, check=False).manifest
+    sets, opts = recorded_command(manifest)
+    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", [f"run={aid.split('/')[0]}", *sets])
+    ctx = make_ctx(stage.STAGE, cfg, store, iteration, opts)
+    prep = prepare(ctx)
+    assert config_hash(prep.config) == manifest["config_hash"]
+    found, why = status(ctx, prep)
+    assert why is None and found is not None and found.id == aid, why
+    return manifest, sets, opts
 
 
 #: the reference's policy of iteration 2 and its two trajectory-following artifacts
@@ -36,22 +44,13 @@ def _hash(stage, iteration, sets, opts=None):
 
 @pytest.mark.parametrize("stage, iteration, aid", CASES, ids=[c[2] for c in CASES])
 def test_the_shipped_artifact_is_current_and_a_new_setting_hashes_only_when_set(stage, iteration, aid):
-    store = ArtifactStore(REPO / "artifacts")
-    shipped = store.get(aid, check=False)
-    sets, opts = recorded(aid)
-    h = shipped.manifest["config_hash"]
-    assert _hash(stage, iteration, sets, opts) == h
+    manifest, sets, opts = _assert_current(stage, iteration, aid)
+    h = manifest["config_hash"]
     key = "command_planner.planner" if stage is imitate else "evaluate.planner"
     assert _hash(stage, iteration, [*sets, f"{key}.select=mean"], opts) == h
     assert _hash(stage, iteration, [*sets, f"{key}.select=mode"], opts) != h
-    # and it is up to date with its inputs as they are shipped (the policy with the iteration-1 model
-    # that commanded its h, the evaluation with the policies and models it ran)
-    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=reference", *sets])
-    ctx = make_ctx(stage.STAGE, cfg, store, iteration, opts)
-    found, why = status(ctx, prepare(ctx))
-    assert why is None and found is not None and found.id == aid, why
     if stage is imitate:  # trained with the reference's own iteration-1 model commanding h
-        assert "reference/iter-1/fit-latent-dish" in [i["id"] for i in shipped.manifest["inputs"]]
+        assert "reference/iter-1/fit-latent-dish" in [i["id"] for i in manifest["inputs"]]
 
 
 NAV = [(1, "bugtrap", "particle", "dish"), (1, "bugtrap", "greedy", "shs"), (1, "cluttered", "particle", "shs"),
@@ -86,15 +85,7 @@ PLREF = [(imitate, "plref/iter-2/imitate"), (evaluate, "plref/iter-2/evaluate")]
 
 @pytest.mark.parametrize("stage, aid", PLREF, ids=[c[1] for c in PLREF])
 def test_the_shipped_plref_iteration_2_is_current_under_its_recorded_command(stage, aid):
-    store = ArtifactStore(REPO / "artifacts")
-    shipped = store.get(aid, check=False)
-    sets, opts = recorded(aid)
-    cfg = load_run_config(REPO / "configs" / "humanoid.yaml", ["run=plref", *sets])
-    ctx = make_ctx(stage.STAGE, cfg, store, 2, opts)
-    prep = prepare(ctx)
-    assert config_hash(prep.config) == shipped.manifest["config_hash"]
-    found, why = status(ctx, prep)
-    assert why is None and found is not None and found.id == aid, why
+    manifest, _, _ = _assert_current(stage, 2, aid)
     # the policy was trained with plref's own iteration-1 model commanding h in its workers
     if stage is imitate:
-        assert [i["id"] for i in shipped.manifest["inputs"]] == ["reference/iter-1/imitate", "plref/iter-1/fit-latent-dish"]
+        assert [i["id"] for i in manifest["inputs"]] == ["reference/iter-1/imitate", "plref/iter-1/fit-latent-dish"]

@@ -17,6 +17,16 @@ For each task it prints the RMS plan-true at 1 s, 2 s, 3 s, 5 s ahead, and the m
 along / lateral parts over all k. A mean lateral offset of the sign of the turn means the model
 predicts a tighter turn than the walker makes (the plan lies inside the executed circle); one
 against it, a wider one. The table's plan-true is the RMS over all k (`dishctl.planning.evaluate`).
+
+With `--openloop` it also separates the model from the planner. At every plan after the first
+(whose history is the lead-in's, not kept in the episode), the same model predicts the root path
+from the same 10 frames of history, with the same inference, under the commands the walker was
+*then given* (read from the episode; the plan's own future commands are not what was executed
+after the next replanning). That prediction is scored against the executed path ("model-true":
+the model's open-loop error on the evaluation's own episodes) and against the plan ("plan-model":
+what the planner's choice of future commands and its particle average add). Rows `model-true`
+and `plan-model` are printed beside `plan` (the plan-true of the same plans, so the three are over
+the same points).
 """
 
 from __future__ import annotations
@@ -57,6 +67,62 @@ def split_errors(res, model_dt: float) -> dict[str, np.ndarray]:
     return {"k": np.concatenate(ks), "along": np.concatenate(along), "lateral": np.concatenate(lat)}
 
 
+class _NoReward:
+    """r_k = 0: every particle keeps its weight (the open-loop prediction's mean over q0)."""
+
+    def __call__(self, k, p, yaw):
+        import torch
+
+        return torch.zeros(p.shape[0], dtype=p.dtype)
+
+    def at(self, t0):
+        return self
+
+
+def openloop_records(res, model, ec, n_particles: int, seed: int):
+    """For each plan after the first: the model's mean predicted path from the plan's history
+    under the commands executed after it (PlanRecord-like objects with .t and .path), and the
+    plan itself, on the same times."""
+    import torch
+
+    from dishctl.planning.planner import ParticlePlanner
+
+    K, T = ec.planner.horizon, ec.controller.history_steps
+    cfg = ec.planner.model_copy(update=dict(n_particles=n_particles, noise_scale=1e-6, resample=False, temperature=1e9,
+                                            warm_start=False, n_paths_kept=0, u_bound=None, iterations=1, hold_steps=1))
+    planner = ParticlePlanner(model, cfg, torch.Generator().manual_seed(seed))
+    pass_h = "h_hist" in __import__("inspect").signature(model.initial_state).parameters
+    X, U = res.features, res.feature_u.reshape(len(res.feature_u), -1)
+    ol, pl = [], []
+    for pr in res.plans:
+        m = int(round(pr.t / model.dt))
+        if m + 1 < T or m >= len(U):
+            continue
+        x_hist = X[m + 1 - T: m + 1]
+        h_hist = None
+        if pass_h:  # as the controller: commands from each frame to the next, then the one in force
+            h_hist = np.concatenate([U[m + 1 - T: m], U[m - 1: m]], 0)
+        fut = U[m: m + K]
+        if len(fut) < K:  # past the episode's end the points are not scored; pad with the last
+            fut = np.concatenate([fut, np.repeat(fut[-1:], K - len(fut), 0)], 0)
+        out = planner.plan(x_hist, pr.pose, _NoReward(), nominal=fut, hold_steps=1, h_hist=h_hist)
+        ol.append(type(pr)(pr.t, pr.pose, out.path, out.samples, out.u, out.expected_return, out.ess_min))
+        pl.append(pr)
+    return ol, pl
+
+
+def plan_vs(plans_a, plans_b, model_dt: float, t_end: float) -> dict[str, np.ndarray]:
+    """Per planned point inside the executed span (as `split_errors`): k and the squared distance
+    between two lists of paths made at the same times."""
+    ks, e2 = [], []
+    for a, b in zip(plans_a, plans_b):
+        K = a.path.shape[0] - 1
+        inside = a.t + np.arange(1, K + 1) * model_dt <= t_end + 1e-9
+        ks.append(np.arange(1, K + 1)[inside])
+        e2.append(np.sum((a.path[1:, :2] - b.path[1:, :2]) ** 2, 1)[inside])
+    return {"k": np.concatenate(ks), "e2": np.concatenate(e2)}
+
+
 def summarise(parts: list[dict[str, np.ndarray]], model_dt: float) -> dict[str, float]:
     k = np.concatenate([p["k"] for p in parts])
     a = np.concatenate([p["along"] for p in parts])
@@ -79,6 +145,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--config", default=str(REPO / "configs" / "humanoid.yaml"))
     ap.add_argument("--out", default=None)
+    ap.add_argument("--openloop", action="store_true",
+                    help="also the model's open-loop prediction under the executed commands (model-true, plan-model)")
+    ap.add_argument("--openloop-particles", type=int, default=256)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a config override of the evaluation, e.g. evaluate.controller.apply_sequence=true")
     args = ap.parse_args()
@@ -116,8 +185,37 @@ def main() -> None:
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(f"{r[h]:.3f}" if isinstance(r[h], float) else str(r[h]) for h in head))
+    if args.openloop:
+        rows.extend(openloop_rows(report, ctx.state["models"], ec, args.openloop_particles))
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
+
+
+def openloop_rows(report, models, ec, n_particles: int) -> list[dict]:
+    """model-true, plan-true and plan-model over the same plans (all but each episode's first)."""
+    from types import SimpleNamespace
+
+    out = []
+    head = ["iteration", "task", "what", "rms", "at_1s", "at_2s", "at_3s", "at_5s", "n_points"]
+    print("\nopen-loop split (plans after the first): " + " | ".join(head))
+    for (m, it) in models:
+        model, dt = models[(m, it)], models[(m, it)].dt
+        for task in ec.tasks:
+            mt, pt, pm = [], [], []
+            for (mm, tt, e, ii), res in report.results.items():
+                if (mm, tt, ii) != (m, task, it):
+                    continue
+                ol, pl = openloop_records(res, model, ec, n_particles, seed=1000 * it + e)
+                mt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=ol), dt))
+                pt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=pl), dt))
+                d = plan_vs(pl, ol, dt, float(res.t[-1]))
+                pm.append({"k": d["k"], "along": np.sqrt(d["e2"]), "lateral": np.zeros_like(d["e2"])})
+            for what, parts in (("model-true", mt), ("plan", pt), ("plan-model", pm)):
+                r = {"model": m, "iteration": it, "task": task, "what": what, **summarise(parts, dt)}
+                r["rms"] = r["plan_true"]
+                out.append(r)
+                print(" | ".join(f"{r[h]:.3f}" if isinstance(r[h], float) else str(r[h]) for h in head))
+    return out
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Where plan-true comes from: the planned-versus-executed error by look-ahead and by direction.
 
     PYTHONPATH=. .venv/bin/python benchmarks/plan_true_by_horizon.py --run reference --iter 2 \
-        [--iterations 1,2] [--episodes 5] [--set evaluate.FIELD=VALUE ...] [--out results.json]
+        [--iterations 1,2] [--episodes 5] [--policy RUN/iter-L/imitate] [--set FIELD=VALUE ...] [--openloop] [--out results.json]
 
 Runs the trajectory-following episodes of `dishctl evaluate` (the same env, lead-in, seeds, planner
 and controller as the stage, on the run's shipped policies and DISH models of the named iterations;
@@ -26,7 +26,8 @@ after the next replanning). That prediction is scored against the executed path 
 the model's open-loop error on the evaluation's own episodes) and against the plan ("plan-model":
 what the planner's choice of future commands and its particle average add). Rows `model-true`
 and `plan-model` are printed beside `plan` (the plan-true of the same plans, so the three are over
-the same points).
+the same points), and `features-true`: the recorded root-motion features integrated the same way
+(the floor of `fit-latent`'s open-loop metric, on these episodes).
 """
 
 from __future__ import annotations
@@ -93,7 +94,10 @@ def openloop_records(res, model, ec, n_particles: int, seed: int):
     planner = ParticlePlanner(model, cfg, torch.Generator().manual_seed(seed))
     pass_h = "h_hist" in __import__("inspect").signature(model.initial_state).parameters
     X, U = res.features, res.feature_u.reshape(len(res.feature_u), -1)
-    ol, pl = [], []
+    from dishctl.latent.train import decoded_root_path
+
+    idx, sign = np.asarray(model.meta.root_motion_index), np.asarray(model.meta.root_motion_sign)
+    ol, pl, fl = [], [], []
     for pr in res.plans:
         m = int(round(pr.t / model.dt))
         if m + 1 < T or m >= len(U):
@@ -108,7 +112,13 @@ def openloop_records(res, model, ec, n_particles: int, seed: int):
         out = planner.plan(x_hist, pr.pose, _NoReward(), nominal=fut, hold_steps=1, h_hist=h_hist)
         ol.append(type(pr)(pr.t, pr.pose, out.path, out.samples, out.u, out.expected_return, out.ess_min))
         pl.append(pr)
-    return ol, pl
+        # the floor: the recorded root-motion features themselves, integrated as the model's are
+        rec = (X[m: m + K + 1][:, idx] * sign)[:, None].astype(np.float64)
+        fpath = decoded_root_path(rec, model.dt, model.meta.step_motion, np.asarray(pr.pose, dtype=np.float64)[None])[:, 0]
+        if len(fpath) < K + 1:
+            fpath = np.concatenate([fpath, np.repeat(fpath[-1:], K + 1 - len(fpath), 0)], 0)
+        fl.append(type(pr)(pr.t, pr.pose, fpath, out.samples, out.u, 0.0, 1.0))
+    return ol, pl, fl
 
 
 def plan_vs(plans_a, plans_b, model_dt: float, t_end: float) -> dict[str, np.ndarray]:
@@ -145,6 +155,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--config", default=str(REPO / "configs" / "humanoid.yaml"))
     ap.add_argument("--out", default=None)
+    ap.add_argument("--policy", default=None, help="imitate artifact id for the policy (as `dishctl evaluate --policy`; default: the run's)")
     ap.add_argument("--openloop", action="store_true",
                     help="also the model's open-loop prediction under the executed commands (model-true, plan-model)")
     ap.add_argument("--openloop-particles", type=int, default=256)
@@ -165,7 +176,7 @@ def main() -> None:
     if args.iterations:
         sets.append(f"evaluate.iterations=[{args.iterations}]")
     cfg = load_run_config(args.config, sets + list(args.set))
-    ctx = make_ctx(evaluate.STAGE, cfg, ArtifactStore(REPO / "artifacts"), args.iter, {"policy": None})
+    ctx = make_ctx(evaluate.STAGE, cfg, ArtifactStore(REPO / "artifacts"), args.iter, {"policy": args.policy})
     prepare(ctx)
     ec = ctx.state["evaluate"]
     torch.set_num_threads(ec.num_threads)
@@ -201,16 +212,17 @@ def openloop_rows(report, models, ec, n_particles: int) -> list[dict]:
     for (m, it) in models:
         model, dt = models[(m, it)], models[(m, it)].dt
         for task in ec.tasks:
-            mt, pt, pm = [], [], []
+            mt, pt, pm, ft = [], [], [], []
             for (mm, tt, e, ii), res in report.results.items():
                 if (mm, tt, ii) != (m, task, it):
                     continue
-                ol, pl = openloop_records(res, model, ec, n_particles, seed=1000 * it + e)
+                ol, pl, fl = openloop_records(res, model, ec, n_particles, seed=1000 * it + e)
+                ft.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=fl), dt))
                 mt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=ol), dt))
                 pt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=pl), dt))
                 d = plan_vs(pl, ol, dt, float(res.t[-1]))
                 pm.append({"k": d["k"], "along": np.sqrt(d["e2"]), "lateral": np.zeros_like(d["e2"])})
-            for what, parts in (("model-true", mt), ("plan", pt), ("plan-model", pm)):
+            for what, parts in (("model-true", mt), ("plan", pt), ("plan-model", pm), ("features-true", ft)):
                 r = {"model": m, "iteration": it, "task": task, "what": what, **summarise(parts, dt)}
                 r["rms"] = r["plan_true"]
                 out.append(r)

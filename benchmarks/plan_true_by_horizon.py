@@ -142,6 +142,8 @@ def summarise(parts: list[dict[str, np.ndarray]], model_dt: float) -> dict[str, 
     for sec in (1.0, 2.0, 3.0, 5.0):
         m = k == int(round(sec / model_dt))
         out[f"at_{sec:g}s"] = float(np.sqrt(e2[m].mean())) if m.any() else float("nan")
+        # the mean distance, as `fit-latent`'s open-loop metric reports it (RMS >= mean)
+        out[f"mean_at_{sec:g}s"] = float(np.sqrt(e2[m]).mean()) if m.any() else float("nan")
     out.update(along_mean=float(a.mean()), along_rms=float(np.sqrt((a * a).mean())),
                lateral_mean=float(b.mean()), lateral_rms=float(np.sqrt((b * b).mean())))
     return out
@@ -207,7 +209,7 @@ def openloop_rows(report, models, ec, n_particles: int) -> list[dict]:
     from types import SimpleNamespace
 
     out = []
-    head = ["iteration", "task", "what", "rms", "at_1s", "at_2s", "at_3s", "at_5s", "n_points"]
+    head = ["iteration", "task", "what", "rms", "at_1s", "at_2s", "at_3s", "at_5s", "mean_at_1s", "mean_at_5s", "n_points"]
     print("\nopen-loop split (plans after the first): " + " | ".join(head))
     for (m, it) in models:
         model, dt = models[(m, it)], models[(m, it)].dt

@@ -192,7 +192,8 @@ def main() -> None:
         dt = ctx.state["models"][(m, it)].dt
         for task in ec.tasks:
             parts = [split_errors(res, dt) for (mm, tt, e, ii), res in report.results.items() if (mm, tt, ii) == (m, task, it)]
-            rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt)})
+            rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt),
+                         "per_episode": [summarise([q], dt)["plan_true"] for q in parts if len(q["k"])]})
     head = ["iteration", "task", "episodes", "plan_true", "at_1s", "at_2s", "at_3s", "at_5s", "along_mean", "along_rms",
             "lateral_mean", "lateral_rms"]
     print(" | ".join(head))

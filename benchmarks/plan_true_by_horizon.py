@@ -33,9 +33,11 @@ the same points), and `features-true`: the recorded root-motion features integra
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -43,14 +45,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def split_errors(res, model_dt: float) -> dict[str, np.ndarray]:
+def split_errors(res, model_dt: float, plans=None) -> dict[str, np.ndarray]:
     """Per planned point inside the executed span: k, along and lateral error [m] (plan - true, in
-    the executed walker's frame)."""
+    the executed walker's frame), for the episode's plans or for `plans` (paths made at the same times)."""
     from dishctl.planning.evaluate import _interp_path
 
     t_true, p_true, yaw_true = res.t, res.poses[:, :2], np.unwrap(res.poses[:, 2])
     ks, along, lat = [], [], []
-    for pr in res.plans:
+    for pr in res.plans if plans is None else plans:
         K = pr.path.shape[0] - 1
         tk = pr.t + np.arange(1, K + 1) * model_dt
         inside = tk <= t_true[-1] + 1e-9
@@ -81,21 +83,24 @@ class _NoReward:
 
 
 def openloop_records(res, model, ec, n_particles: int, seed: int):
-    """For each plan after the first: the model's mean predicted path from the plan's history
-    under the commands executed after it (PlanRecord-like objects with .t and .path), and the
-    plan itself, on the same times."""
+    """For each plan after the first, three paths (objects with .t and .path (K+1, 3)) on the same
+    times: the model's mean predicted path from the plan's history under the commands executed after
+    it, the plan itself, and the recorded root-motion features integrated from the plan's pose.
+
+    The prediction runs through the planner itself with no exploration and equal weights (noise
+    1e-6, no resampling, an infinite temperature), so its inference of z_1 and its path integration
+    are the plan's own, and the two differ only by the commands."""
     import torch
 
+    from dishctl.latent.train import decoded_root_path
     from dishctl.planning.planner import ParticlePlanner
 
     K, T = ec.planner.horizon, ec.controller.history_steps
     cfg = ec.planner.model_copy(update=dict(n_particles=n_particles, noise_scale=1e-6, resample=False, temperature=1e9,
                                             warm_start=False, n_paths_kept=0, u_bound=None, iterations=1, hold_steps=1))
     planner = ParticlePlanner(model, cfg, torch.Generator().manual_seed(seed))
-    pass_h = "h_hist" in __import__("inspect").signature(model.initial_state).parameters
+    pass_h = "h_hist" in inspect.signature(model.initial_state).parameters
     X, U = res.features, res.feature_u.reshape(len(res.feature_u), -1)
-    from dishctl.latent.train import decoded_root_path
-
     idx, sign = np.asarray(model.meta.root_motion_index), np.asarray(model.meta.root_motion_sign)
     ol, pl, fl = [], [], []
     for pr in res.plans:
@@ -110,27 +115,28 @@ def openloop_records(res, model, ec, n_particles: int, seed: int):
         if len(fut) < K:  # past the episode's end the points are not scored; pad with the last
             fut = np.concatenate([fut, np.repeat(fut[-1:], K - len(fut), 0)], 0)
         out = planner.plan(x_hist, pr.pose, _NoReward(), nominal=fut, hold_steps=1, h_hist=h_hist)
-        ol.append(type(pr)(pr.t, pr.pose, out.path, out.samples, out.u, out.expected_return, out.ess_min))
+        ol.append(SimpleNamespace(t=pr.t, path=out.path))
         pl.append(pr)
         # the floor: the recorded root-motion features themselves, integrated as the model's are
         rec = (X[m: m + K + 1][:, idx] * sign)[:, None].astype(np.float64)
         fpath = decoded_root_path(rec, model.dt, model.meta.step_motion, np.asarray(pr.pose, dtype=np.float64)[None])[:, 0]
         if len(fpath) < K + 1:
             fpath = np.concatenate([fpath, np.repeat(fpath[-1:], K + 1 - len(fpath), 0)], 0)
-        fl.append(type(pr)(pr.t, pr.pose, fpath, out.samples, out.u, 0.0, 1.0))
+        fl.append(SimpleNamespace(t=pr.t, path=fpath))
     return ol, pl, fl
 
 
 def plan_vs(plans_a, plans_b, model_dt: float, t_end: float) -> dict[str, np.ndarray]:
-    """Per planned point inside the executed span (as `split_errors`): k and the squared distance
-    between two lists of paths made at the same times."""
-    ks, e2 = [], []
+    """Per planned point inside the executed span (as `split_errors`): k and the distance between two
+    lists of paths made at the same times, in `summarise`'s form (the whole distance as 'along')."""
+    ks, d = [], []
     for a, b in zip(plans_a, plans_b):
         K = a.path.shape[0] - 1
         inside = a.t + np.arange(1, K + 1) * model_dt <= t_end + 1e-9
         ks.append(np.arange(1, K + 1)[inside])
-        e2.append(np.sum((a.path[1:, :2] - b.path[1:, :2]) ** 2, 1)[inside])
-    return {"k": np.concatenate(ks), "e2": np.concatenate(e2)}
+        d.append(np.linalg.norm(a.path[1:, :2] - b.path[1:, :2], axis=1)[inside])
+    dist = np.concatenate(d)
+    return {"k": np.concatenate(ks), "along": dist, "lateral": np.zeros_like(dist)}
 
 
 def summarise(parts: list[dict[str, np.ndarray]], model_dt: float) -> dict[str, float]:
@@ -207,8 +213,6 @@ def main() -> None:
 
 def openloop_rows(report, models, ec, n_particles: int) -> list[dict]:
     """model-true, plan-true and plan-model over the same plans (all but each episode's first)."""
-    from types import SimpleNamespace
-
     out = []
     head = ["iteration", "task", "what", "rms", "at_1s", "at_2s", "at_3s", "at_5s", "mean_at_1s", "mean_at_5s", "n_points"]
     print("\nopen-loop split (plans after the first): " + " | ".join(head))
@@ -220,11 +224,10 @@ def openloop_rows(report, models, ec, n_particles: int) -> list[dict]:
                 if (mm, tt, ii) != (m, task, it):
                     continue
                 ol, pl, fl = openloop_records(res, model, ec, n_particles, seed=1000 * it + e)
-                ft.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=fl), dt))
-                mt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=ol), dt))
-                pt.append(split_errors(SimpleNamespace(t=res.t, poses=res.poses, plans=pl), dt))
-                d = plan_vs(pl, ol, dt, float(res.t[-1]))
-                pm.append({"k": d["k"], "along": np.sqrt(d["e2"]), "lateral": np.zeros_like(d["e2"])})
+                ft.append(split_errors(res, dt, fl))
+                mt.append(split_errors(res, dt, ol))
+                pt.append(split_errors(res, dt, pl))
+                pm.append(plan_vs(pl, ol, dt, float(res.t[-1])))
             for what, parts in (("model-true", mt), ("plan", pt), ("plan-model", pm), ("features-true", ft)):
                 r = {"model": m, "iteration": it, "task": task, "what": what, **summarise(parts, dt)}
                 r["rms"] = r["plan_true"]

@@ -18,6 +18,11 @@ along / lateral parts over all k. A mean lateral offset of the sign of the turn 
 predicts a tighter turn than the walker makes (the plan lies inside the executed circle); one
 against it, a wider one. The table's plan-true is the RMS over all k (`dishctl.planning.evaluate`).
 
+`plan_true_seg` / `plan_ref_seg` (and `plan_ref`, all k) read the paper's "planned trajectory" the other
+way it can be read: as the part of each plan that is executed before the next replanning (k = 1 ..
+1 / (replan_hz dt), the first second at 1 Hz), the plans' segments joined into one trajectory. The
+paper does not say which it means; the stage reports the whole-horizon reading, and so do the targets.
+
 With `--openloop` it also separates the model from the planner. At every plan after the first
 (whose history is the lead-in's, not kept in the episode), the same model predicts the root path
 from the same 10 frames of history, with the same inference, under the commands the walker was
@@ -68,6 +73,22 @@ def split_errors(res, model_dt: float, plans=None) -> dict[str, np.ndarray]:
     if not ks:
         return {"k": np.zeros(0, int), "along": np.zeros(0), "lateral": np.zeros(0)}
     return {"k": np.concatenate(ks), "along": np.concatenate(along), "lateral": np.concatenate(lat)}
+
+
+def ref_errors(res, model_dt: float) -> dict[str, np.ndarray]:
+    """Per planned point (every k, as the stage's plan-ref): k and |plan - reference|^2, against the
+    episode's reference path (its time step in info['ref_dt'], set by `run_following_episode`)."""
+    from dishctl.planning.evaluate import _interp_path
+
+    ref, ref_dt = res.reference, res.info["ref_dt"]
+    t_ref = np.arange(ref.shape[0]) * ref_dt
+    ks, e2 = [], []
+    for pr in res.plans:
+        K = pr.path.shape[0] - 1
+        tk = pr.t + np.arange(1, K + 1) * model_dt
+        ks.append(np.arange(1, K + 1))
+        e2.append(np.sum((pr.path[1:, :2] - _interp_path(tk, t_ref, ref)) ** 2, axis=1))
+    return {"ref_k": np.concatenate(ks), "ref_e2": np.concatenate(e2)}
 
 
 class _NoReward:
@@ -139,12 +160,24 @@ def plan_vs(plans_a, plans_b, model_dt: float, t_end: float) -> dict[str, np.nda
     return {"k": np.concatenate(ks), "along": dist, "lateral": np.zeros_like(dist)}
 
 
-def summarise(parts: list[dict[str, np.ndarray]], model_dt: float) -> dict[str, float]:
+def summarise(parts: list[dict[str, np.ndarray]], model_dt: float, seg_steps: int = 0) -> dict[str, float]:
+    """RMS plan-true over all k and at 1/2/3/5 s, along/lateral parts; with seg_steps, also over k <= seg_steps
+    (the executed segment) and, for parts that carry the reference ('ref_k', 'ref_e2'), plan-ref."""
     k = np.concatenate([p["k"] for p in parts])
     a = np.concatenate([p["along"] for p in parts])
     b = np.concatenate([p["lateral"] for p in parts])
     e2 = a * a + b * b
     out = {"plan_true": float(np.sqrt(e2.mean())), "n_points": int(len(k))}
+    if seg_steps:
+        m = k <= seg_steps
+        out["plan_true_seg"] = float(np.sqrt(e2[m].mean())) if m.any() else float("nan")
+    ref = [p for p in parts if "ref_k" in p]
+    if ref:
+        rk = np.concatenate([p["ref_k"] for p in ref])
+        r2 = np.concatenate([p["ref_e2"] for p in ref])
+        out["plan_ref"] = float(np.sqrt(r2.mean()))
+        if seg_steps:
+            out["plan_ref_seg"] = float(np.sqrt(r2[rk <= seg_steps].mean()))
     for sec in (1.0, 2.0, 3.0, 5.0):
         m = k == int(round(sec / model_dt))
         out[f"at_{sec:g}s"] = float(np.sqrt(e2[m].mean())) if m.any() else float("nan")
@@ -196,12 +229,19 @@ def main() -> None:
     rows = []
     for (m, it) in ctx.state["models"]:
         dt = ctx.state["models"][(m, it)].dt
+        seg = max(1, int(round(1.0 / (ec.controller.replan_hz * dt))))
         for task in ec.tasks:
-            parts = [split_errors(res, dt) for (mm, tt, e, ii), res in report.results.items() if (mm, tt, ii) == (m, task, it)]
-            rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt),
+            parts = [{**split_errors(res, dt), **ref_errors(res, dt)}
+                     for (mm, tt, e, ii), res in report.results.items() if (mm, tt, ii) == (m, task, it)]
+            rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt, seg),
                          "per_episode": [summarise([q], dt)["plan_true"] for q in parts if len(q["k"])]})
+        every = [r for r in rows if (r["model"], r["iteration"]) == (m, it)]
+        both = [{**split_errors(res, dt), **ref_errors(res, dt)}
+                for (mm, tt, e, ii), res in report.results.items() if (mm, ii) == (m, it)]
+        rows.append({"model": m, "iteration": it, "task": "all", "episodes": sum(r["episodes"] for r in every),
+                     **summarise(both, dt, seg)})
     head = ["iteration", "task", "episodes", "plan_true", "at_1s", "at_2s", "at_3s", "at_5s", "along_mean", "along_rms",
-            "lateral_mean", "lateral_rms"]
+            "lateral_mean", "lateral_rms", "plan_ref", "plan_true_seg", "plan_ref_seg"]
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(f"{r[h]:.3f}" if isinstance(r[h], float) else str(r[h]) for h in head))

@@ -212,7 +212,30 @@ class Report:
         lines += ["", "### Comp2: per task (ours / paper)", ""]
         lines += self._comp2_table(c2, order) + [""]
         lines += self._split_table(c1, c2, order)
+        lines += self._segment_table(c1, c2, order)
         return lines + self._path_figures(c1, order) + [""]
+
+    @staticmethod
+    def _segment_table(c1: dict[tuple[str, int], tuple[dict, Artifact]], c2: dict[tuple[str, int, str], tuple[dict, Artifact]],
+                       order: list[tuple[str, int]]) -> list[str]:
+        """plan-ref / plan-true over each plan's executed segment (evaluate artifacts since 2026-12-22)
+        beside the whole-horizon figures and the paper's, which do not say which reading they are."""
+        if not any("plan_true_seg" in c1[k][0] for k in order):
+            return []
+        rows = []
+        for k in order:
+            row = [model_label(*k)]
+            for got, paper in [(c1.get(k), PAPER_COMP1.get(k))] + [(c2.get((k[0], k[1], t)), PAPER_COMP2.get((k[0], k[1], t)))
+                                                               for t in TASKS]:
+                for m in ("plan_ref", "plan_true"):
+                    row.append("–" if got is None else f"{_cell(got[0], m)} / {_cell(got[0], m + '_seg')} / {_paper(paper, m)}")
+            rows.append(row)
+        hdr = ["model"] + [f"{t}: {m}" for t in ("all",) + tuple(TASKS) for m in ("plan-ref", "plan-true")]
+        return ["### plan-ref and plan-true: whole plan / executed segment / paper", "",
+                "The paper's \"planned trajectory\" can be read two ways: every plan over its whole 5 s horizon "
+                "(the tables above), or only the part of each plan that is executed before the next replanning "
+                "(the first second at 1 Hz), the plans' segments joined into one trajectory. The paper does not "
+                "say which; both are given here, the paper's value last.", ""] + _table(hdr, rows) + [""]
 
     @staticmethod
     def _split_table(c1: dict[tuple[str, int], tuple[dict, Artifact]], c2: dict[tuple[str, int, str], tuple[dict, Artifact]],

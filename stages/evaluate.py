@@ -128,7 +128,8 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
                      "each row above the paper's value")
     t1.add_column("model", no_wrap=True)
     t1.add_column("L", justify="right", no_wrap=True, min_width=1)
-    extra = ("ref-true cross-track", "speed / clip's")  # EXTRA_METRICS: ours only, no paper value
+    # EXTRA_METRICS: ours only, no paper value
+    extra = ("ref-true cross-track", "speed / clip's", "plan-ref, executed segment", "plan-true, executed segment")
     for m in ("recon", "||ref-true||", "||plan-ref||", "||plan-true||", "falls", *extra):
         t1.add_column(m, justify="right", no_wrap=True)
     for r in comp1:
@@ -136,7 +137,7 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
         t1.add_row(r["model"], str(it), *[fmt_cell(r, m) for m in METRICS], f"{r['falls']}/{r['episodes']}",
                    *[fmt_cell(r, m) for m in EXTRA_METRICS])
         if r.get("in_paper"):
-            t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "", "", "")
+            t1.add_row("[dim]  paper[/dim]", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS)], "", *[""] * len(extra))
     t2 = Table(title="Table Comp2: per task (paper's value below each row)")
     for c in ("model", "L", "task", "||ref-true||", "||plan-ref||", "||plan-true||", "falls", *extra):
         t2.add_column(c, justify="left" if c in ("model", "task") else "right", no_wrap=True, min_width=1)
@@ -144,7 +145,7 @@ def comp_tables(comp1: list[dict], comp2: list[dict]):
         t2.add_row(r["model"], str(r.get("iteration", 1)), r["task"], *[fmt_cell(r, m) for m in METRICS[1:]],
                    f"{r['falls']}/{r['episodes']}", *[fmt_cell(r, m) for m in EXTRA_METRICS])
         if r.get("in_paper"):
-            t2.add_row("[dim]  paper[/dim]", "", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS[1:])], "", "", "")
+            t2.add_row("[dim]  paper[/dim]", "", "", *[f"[dim]{v}[/dim]" for v in paper(r, METRICS[1:])], "", *[""] * len(extra))
     return t1, t2
 
 

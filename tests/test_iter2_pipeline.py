@@ -76,6 +76,11 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
         row = next(ln for ln in md.splitlines() if ln.startswith(f"| {name} |"))
         assert f"| {dish['episodes']} | {dish['falls']} |" in row and f"{dish['plan_ref']:.3f}" in row, row
         assert paper in row, row
+    # both readings of plan-true: the whole plan, and only each plan's executed segment
+    seg = md.split("### plan-ref and plan-true: whole plan / executed segment / paper")[1]
+    dish2 = next(r for r in comp1 if r["model"] == "dish" and int(r["iteration"]) == 2)
+    row = next(ln for ln in seg.splitlines() if ln.startswith("| DISH+ |"))
+    assert f"{dish2['plan_true']:.3f}" in row and f"{dish2['plan_true_seg']:.3f}" in row, row
     assert "`e2e/iter-2/navigate-bugtrap-particle-dish`" in md and "## 5. Lineage" in md
     assert "`dishctl pipeline --config" in md  # the command recorded in the manifests
     figs = [ln.split("](")[1].rstrip(")") for ln in md.splitlines() if ln.startswith("![")]

@@ -72,6 +72,25 @@ def test_path_errors_against_a_known_offset():
     assert np.isclose(e["ref_true"], 0.3) and np.isclose(e["plan_ref"], 0.0, atol=1e-9) and np.isclose(e["plan_true"], 0.3)
 
 
+def test_segment_errors_score_only_the_part_of_each_plan_executed_before_replanning():
+    # a 2 s plan (20 steps) drifting 0.1 m sideways a step from the executed path (= the reference),
+    # replanned every 10 steps: the segment figures are over k = 1..10 only, the whole ones over 1..20
+    from dishctl.planning.controller import PlanRecord
+
+    t = np.arange(31) * 0.1
+    line = np.stack([t, np.zeros_like(t)], axis=1)
+    poses = np.stack([t, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    k = np.arange(21)
+    path = np.stack([k * 0.1, k * 0.1, np.zeros(21)], axis=1)
+    plan = PlanRecord(0.0, poses[0], path, np.zeros((0, 21, 2)), np.zeros((20, 1)), 0.0, 1.0)
+    res = EpisodeResult(t, poses, np.zeros((30, 1)), np.zeros((4, 3)), np.zeros((3, 1)), [plan])
+    e = path_errors(res, line, 0.1, 0.1, seg_steps=10)
+    seg, whole = np.sqrt(np.mean((0.1 * k[1:11]) ** 2)), np.sqrt(np.mean((0.1 * k[1:]) ** 2))
+    assert np.isclose(e["plan_true_seg"], seg) and np.isclose(e["plan_ref_seg"], seg)
+    assert np.isclose(e["plan_true"], whole) and np.isclose(e["plan_ref"], whole)
+    assert "plan_true_seg" not in path_errors(res, line, 0.1, 0.1)  # only when asked
+
+
 def test_following_report_tables_and_falls(tmp_path):
     models = {"unicycle": UnicycleModel(), "faller": UnicycleModel()}
     rep = evaluate_following(models, make_plant_factory(noise=0.05, fall_model="faller"), cfg())

@@ -12,6 +12,11 @@ replanning at 1 Hz. Per episode we measure (metres, RMS over time):
                part within +-3 s of t), what steering can correct; the rest of ref_true is along the
                path, the walker early or late on the clip's own speed (h only steers)
     speed      executed path length over the reference's over the same time (1 = the clip's pace)
+    plan_ref_seg, plan_true_seg
+               plan_ref and plan_true over each plan's executed segment only, k = 1 .. 1 / (replan_hz
+               dt) (the first second at 1 Hz): the other reading of the paper's "planned trajectory",
+               the plans' executed parts joined into one. The paper does not say which it means; the
+               table's plan_ref / plan_true (and the paper's targets as we hold them) are the whole-horizon ones
     recon      open-loop reconstruction of the model features along the episode: from the
                model's inferred state at the start of each window of W model steps, the model is
                stepped with the commands (or actions) that were applied and decoded; RMS over the
@@ -45,7 +50,7 @@ from dishctl.planning.rewards import TrackingReward
 from dishctl.registry import DISH, SAS, SHS, ZAZ, task_index
 
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
-EXTRA_METRICS = ("ref_cross", "speed")  # ours only: no paper value
+EXTRA_METRICS = ("ref_cross", "speed", "plan_ref_seg", "plan_true_seg")  # ours only: no paper value
 CROSS_WINDOW_S = 3.0  # ref_cross looks for the nearest reference point within +-this of t
 
 # The paper's Table Comp1 (averages over the three tasks) and Table Comp2 (per task), metres;
@@ -87,8 +92,10 @@ def _interp_path(t_query: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarra
     return np.stack([np.interp(t_query, t, p[:, 0]), np.interp(t_query, t, p[:, 1])], axis=1)
 
 
-def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: float) -> dict[str, float]:
-    """ref_true, plan_ref, plan_true RMS [m] of one episode (see the module docstring)."""
+def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: float,
+                seg_steps: int | None = None) -> dict[str, float]:
+    """ref_true, plan_ref, plan_true RMS [m] of one episode (see the module docstring); with seg_steps
+    (model steps between two replannings) also plan_ref_seg / plan_true_seg over k <= seg_steps."""
     t_true, p_true = res.t, res.poses[:, :2]
     t_ref = np.arange(ref.shape[0]) * ref_dt
     d = _interp_path(t_true, t_ref, ref) - p_true
@@ -97,17 +104,24 @@ def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: fl
     # the reference over the executed time span [0, t_end]
     ref_len = _path_length(_interp_path(np.concatenate([t_ref[t_ref < t_true[-1]], t_true[-1:]]), t_ref, ref))
     out["speed"] = _path_length(p_true) / ref_len if ref_len > 1e-9 else float("nan")
-    e_ref, e_true = [], []
+    e_ref, e_true, k_ref, k_true = [], [], [], []
     for pr in res.plans:
         K = pr.path.shape[0] - 1
-        tk = pr.t + np.arange(1, K + 1) * model_dt
+        k = np.arange(1, K + 1)
+        tk = pr.t + k * model_dt
         pk = pr.path[1:, :2]
         e_ref.append(np.sum((pk - _interp_path(tk, t_ref, ref)) ** 2, axis=1))
+        k_ref.append(k)
         inside = tk <= t_true[-1] + 1e-9
         if inside.any():
             e_true.append(np.sum((pk[inside] - _interp_path(tk[inside], t_true, p_true)) ** 2, axis=1))
-    out["plan_ref"] = float(np.sqrt(np.mean(np.concatenate(e_ref)))) if e_ref else float("nan")
-    out["plan_true"] = float(np.sqrt(np.mean(np.concatenate(e_true)))) if e_true else float("nan")
+            k_true.append(k[inside])
+    for name, e, ks in (("plan_ref", e_ref, k_ref), ("plan_true", e_true, k_true)):
+        e2, kk = (np.concatenate(e), np.concatenate(ks)) if e else (np.zeros(0), np.zeros(0, int))
+        out[name] = float(np.sqrt(np.mean(e2))) if e2.size else float("nan")
+        if seg_steps is not None:
+            m = kk <= seg_steps
+            out[name + "_seg"] = float(np.sqrt(np.mean(e2[m]))) if m.any() else float("nan")
     return out
 
 
@@ -186,6 +200,8 @@ class EpisodeMetrics:
     iteration: int = 1
     ref_cross: float = float("nan")
     speed: float = float("nan")
+    plan_ref_seg: float = float("nan")
+    plan_true_seg: float = float("nan")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -246,7 +262,7 @@ class EvaluationReport:
         return out
 
 
-TRUE_PATH_METRICS = ("ref_true", "plan_true", "ref_cross", "speed")  # measured on the executed path: F if it fell
+TRUE_PATH_METRICS = ("ref_true", "plan_true", "ref_cross", "speed", "plan_true_seg")  # on the executed path: F if it fell
 
 
 def fmt_cell(row: dict, metric: str) -> str:
@@ -284,7 +300,8 @@ def run_following_episode(
 def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig,
                     iteration: int = 1) -> EpisodeMetrics:
     assert res.reference is not None, "episode_metrics needs a trajectory-following episode (with a reference)"
-    err = path_errors(res, res.reference, ref_dt, model.dt)
+    seg = max(1, int(round(1.0 / (cfg.controller.replan_hz * model.dt))))  # model steps a plan is executed for
+    err = path_errors(res, res.reference, ref_dt, model.dt, seg_steps=seg)
     # feature_u holds what the model searched (h, or the action for sas'/zaz') at each model step
     rec = reconstruction_rms(model, res.features, res.feature_u, window=cfg.recon_window, generator=torch.Generator().manual_seed(seed))
     return EpisodeMetrics(

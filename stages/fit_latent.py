@@ -58,7 +58,7 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
                     "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0,
                     "apiae.root_motion_weight": 1.0,
                     "warm_start_features": False, "path_loss_weight": None, "path_horizon_s": 5.0,
-                    "path_start_every_s": 0.5, "path_starts": 256}
+                    "path_start_every_s": 0.5, "path_starts": 256, "early_stop_min_delta_abs": None}
 
 
 def _hashed_config(fc: Any) -> dict[str, Any]:
@@ -191,7 +191,9 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
         f"{'objective' if fc.select_on == 'objective' else 'open-loop root error at 5 s'} at epoch "
         f"{m['best_epoch']}, whose weights these are), batch {fc.batch_size}, Adam lr {fc.lr} "
         f"({fc.lr_schedule} schedule, final {m['lr_final']:.2g}), early stopping after {fc.early_stop_patience} "
-        f"evaluations without a {fc.early_stop_min_delta:g} relative improvement, median "
+        f"evaluations without a {fc.early_stop_min_delta:g} relative improvement"
+        + (f" (or {fc.early_stop_min_delta_abs:g} absolute, the smaller)" if fc.early_stop_min_delta_abs else "")
+        + ", median "
         f"{m['windows_per_s_median']:.0f} windows/s"
         + (f"; warm start from `{prev.id}`" if prev is not None else "; fresh initialisation"),
         f"- held-out reconstruction RMS: {m['held_recon_rms']:.4f} of the feature std ({m['held_recon_rms_raw']:.4f} raw)",

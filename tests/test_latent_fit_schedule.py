@@ -140,3 +140,22 @@ def test_early_stopping_on_the_objective_runs_while_the_elbo_rises_and_keeps_the
     assert by_obj.metrics["epochs"] != by_sel.metrics["epochs"] or by_obj.stopped != by_sel.stopped
     with pytest.raises(ValueError):
         _cfg(early_stop_on="elbo")
+
+
+def test_an_absolute_tolerance_keeps_a_fit_far_from_convergence_going():
+    """early_stop_min_delta_abs: with |objective| in the hundreds a 3% rule asks for ~15 nats an
+    evaluation; a steady 5-nat gain counts under a 3-nat absolute tolerance (the smaller one applies),
+    and near zero the relative rule is the stricter and still applies."""
+    from dishctl.latent.train import _improves
+
+    assert not _improves(445.0, 450.0, 0.03)  # 5 nats < 3% of 450
+    assert _improves(445.0, 450.0, 0.03, 3.0)
+    assert not _improves(448.0, 450.0, 0.03, 3.0)  # 2 nats: neither
+    assert not _improves(-101.0, -100.0, 0.03, 3.0) and _improves(-104.0, -100.0, 0.03, 3.0)  # 3% of 100 = 3
+    assert not _improves(float("nan"), 450.0, 0.03, 3.0)
+    # the hashed config of a fit that leaves it unset is unchanged (the shipped fits stay current)
+    from stages.fit_latent import _hashed_config
+
+    plain = _hashed_config(_cfg())
+    assert "early_stop_min_delta_abs" not in plain
+    assert _hashed_config(_cfg(early_stop_min_delta_abs=3.0))["early_stop_min_delta_abs"] == 3.0

@@ -96,6 +96,12 @@ class FitLatentConfig(StrictModel):
     early_stop_min_delta: float = Field(
         1e-3, ge=0, description="Improvement that counts, relative to |best held-out objective| (1e-3 of a "
         "-1000 nats/window ELBO is 1 nat).")
+    early_stop_min_delta_abs: Optional[float] = Field(
+        None, gt=0, description="When set, an improvement of the held-out objective also counts when it beats the "
+        "best by this much, in the objective's own units (DISH: nats a window): the smaller of the two tolerances "
+        "applies, to early stopping and to the plateau schedule. A relative rule alone asks a fit far from "
+        "convergence (|objective| of hundreds) for tens of nats an evaluation. The selection metric "
+        "(select_on=root_err_5s, metres) keeps the relative rule.")
     lr_schedule: Literal["plateau", "cosine", "constant"] = Field(
         "plateau", description="'plateau': multiply the lr by lr_factor after lr_patience evaluations without "
         "improvement (same test as early stopping); 'cosine': cosine decay from lr to lr_min over `epochs`.")

@@ -419,9 +419,13 @@ def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optim
             "windows_per_s": steps * B / dt_epoch, "epoch_s": dt_epoch, "skipped_batches": skipped}
 
 
-def _improves(value: float, best: float, min_delta: float) -> bool:
-    """Whether `value` beats `best` (lower is better) by min_delta relative to |best|."""
-    return math.isfinite(value) and value < best - min_delta * abs(best if math.isfinite(best) else value)
+def _improves(value: float, best: float, min_delta: float, min_delta_abs: float | None = None) -> bool:
+    """Whether `value` beats `best` (lower is better) by min_delta relative to |best|, or, when
+    min_delta_abs is given, by that much absolute if it is the smaller tolerance."""
+    tol = min_delta * abs(best if math.isfinite(best) else value)
+    if min_delta_abs is not None:
+        tol = min(tol, min_delta_abs)
+    return math.isfinite(value) and value < best - tol
 
 
 def open_loop_row(model: InternalModel, episodes: Sequence[EpisodeSequence], cfg: FitLatentConfig) -> dict[str, float]:
@@ -450,7 +454,7 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
     obj = held_objective(cfg.model, row, cfg.path_loss_weight)
     if math.isnan(prog.best_obj):  # a checkpoint from before best_obj: `best` was the objective's
         prog.best_obj = prog.best if cfg.select_on == "objective" else math.inf
-    if _improves(obj, prog.best_obj, cfg.early_stop_min_delta):
+    if _improves(obj, prog.best_obj, cfg.early_stop_min_delta, cfg.early_stop_min_delta_abs):
         prog.best_obj, prog.bad_lr, prog.bad_obj = obj, 0, 0
     else:
         prog.bad_lr += 1
@@ -459,7 +463,8 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
             prog.lr, prog.bad_lr = max(prog.lr * cfg.lr_factor, cfg.lr_min), 0
     sel = obj if cfg.select_on == "objective" else row.get("held_root_err_5s")
     if sel is not None:  # None: the selection metric is not computed at this evaluation
-        if _improves(sel, prog.best, cfg.early_stop_min_delta):
+        abs_tol = cfg.early_stop_min_delta_abs if cfg.select_on == "objective" else None
+        if _improves(sel, prog.best, cfg.early_stop_min_delta, abs_tol):
             prog.best, prog.best_epoch, prog.bad_evals = sel, epoch + 1, 0
             best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         else:

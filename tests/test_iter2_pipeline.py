@@ -79,8 +79,11 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
     # both readings of plan-true: the whole plan, and only each plan's executed segment
     seg = md.split("### plan-ref and plan-true: whole plan / executed segment / paper")[1]
     dish2 = next(r for r in comp1 if r["model"] == "dish" and int(r["iteration"]) == 2)
-    row = next(ln for ln in seg.splitlines() if ln.startswith("| DISH+ |"))
-    assert f"{dish2['plan_true']:.3f}" in row and f"{dish2['plan_true_seg']:.3f}" in row, row
+    row = next(ln for ln in seg.splitlines() if ln.startswith("| DISH+ |")).split(" | ")
+    # plan-ref in both readings, then plan-true ('F' where the row fell), each beside the paper's value
+    assert row[1].startswith(f"{dish2['plan_ref']:.3f}") and f"/ {dish2['plan_ref_seg']:.3f}" in row[1], row
+    true_cells = ("F", "F") if dish2["fell"] else (f"{dish2['plan_true']:.3f}", f"{dish2['plan_true_seg']:.3f}")
+    assert row[2].startswith(true_cells[0]) and f"/ {true_cells[1]}" in row[2] and row[2].endswith("0.111"), row
     assert "`e2e/iter-2/navigate-bugtrap-particle-dish`" in md and "## 5. Lineage" in md
     assert "`dishctl pipeline --config" in md  # the command recorded in the manifests
     figs = [ln.split("](")[1].rstrip(")") for ln in md.splitlines() if ln.startswith("![")]

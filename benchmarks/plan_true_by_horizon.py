@@ -78,17 +78,10 @@ def split_errors(res, model_dt: float, plans=None) -> dict[str, np.ndarray]:
 def ref_errors(res, model_dt: float) -> dict[str, np.ndarray]:
     """Per planned point (every k, as the stage's plan-ref): k and |plan - reference|^2, against the
     episode's reference path (its time step in info['ref_dt'], set by `run_following_episode`)."""
-    from dishctl.planning.evaluate import _interp_path
+    from dishctl.planning.evaluate import plan_point_errors
 
-    ref, ref_dt = res.reference, res.info["ref_dt"]
-    t_ref = np.arange(ref.shape[0]) * ref_dt
-    ks, e2 = [], []
-    for pr in res.plans:
-        K = pr.path.shape[0] - 1
-        tk = pr.t + np.arange(1, K + 1) * model_dt
-        ks.append(np.arange(1, K + 1))
-        e2.append(np.sum((pr.path[1:, :2] - _interp_path(tk, t_ref, ref)) ** 2, axis=1))
-    return {"ref_k": np.concatenate(ks), "ref_e2": np.concatenate(e2)}
+    k, e2 = plan_point_errors(res, res.reference, res.info["ref_dt"], model_dt)["plan_ref"]
+    return {"ref_k": k, "ref_e2": e2}
 
 
 class _NoReward:
@@ -207,7 +200,7 @@ def main() -> None:
     import torch
 
     from dishctl.config import load_run_config
-    from dishctl.planning.evaluate import humanoid_following
+    from dishctl.planning.evaluate import humanoid_following, segment_steps
     from dishctl.store import ArtifactStore
     from stages import evaluate
     from stages._common import make_ctx, prepare
@@ -229,17 +222,16 @@ def main() -> None:
     rows = []
     for (m, it) in ctx.state["models"]:
         dt = ctx.state["models"][(m, it)].dt
-        seg = max(1, int(round(1.0 / (ec.controller.replan_hz * dt))))
-        for task in ec.tasks:
-            parts = [{**split_errors(res, dt), **ref_errors(res, dt)}
-                     for (mm, tt, e, ii), res in report.results.items() if (mm, tt, ii) == (m, task, it)]
+        seg = segment_steps(ec, dt)
+        by_task = {task: [] for task in ec.tasks}
+        for (mm, tt, _e, ii), res in report.results.items():
+            if (mm, ii) == (m, it):
+                by_task[tt].append({**split_errors(res, dt), **ref_errors(res, dt)})
+        for task, parts in by_task.items():
             rows.append({"model": m, "iteration": it, "task": task, "episodes": len(parts), **summarise(parts, dt, seg),
                          "per_episode": [summarise([q], dt)["plan_true"] for q in parts if len(q["k"])]})
-        every = [r for r in rows if (r["model"], r["iteration"]) == (m, it)]
-        both = [{**split_errors(res, dt), **ref_errors(res, dt)}
-                for (mm, tt, e, ii), res in report.results.items() if (mm, ii) == (m, it)]
-        rows.append({"model": m, "iteration": it, "task": "all", "episodes": sum(r["episodes"] for r in every),
-                     **summarise(both, dt, seg)})
+        every = [q for parts in by_task.values() for q in parts]
+        rows.append({"model": m, "iteration": it, "task": "all", "episodes": len(every), **summarise(every, dt, seg)})
     head = ["iteration", "task", "episodes", "plan_true", "at_1s", "at_2s", "at_3s", "at_5s", "along_mean", "along_rms",
             "lateral_mean", "lateral_rms", "plan_ref", "plan_true_seg", "plan_ref_seg"]
     print(" | ".join(head))

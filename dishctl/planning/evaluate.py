@@ -104,6 +104,22 @@ def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: fl
     # the reference over the executed time span [0, t_end]
     ref_len = _path_length(_interp_path(np.concatenate([t_ref[t_ref < t_true[-1]], t_true[-1:]]), t_ref, ref))
     out["speed"] = _path_length(p_true) / ref_len if ref_len > 1e-9 else float("nan")
+    pts = plan_point_errors(res, ref, ref_dt, model_dt)
+    for name in ("plan_ref", "plan_true"):
+        kk, e2 = pts[name]
+        out[name] = float(np.sqrt(np.mean(e2))) if e2.size else float("nan")
+        if seg_steps is not None:
+            m = kk <= seg_steps
+            out[name + "_seg"] = float(np.sqrt(np.mean(e2[m]))) if m.any() else float("nan")
+    return out
+
+
+def plan_point_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float,
+                      model_dt: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per planned point of every plan, (k, squared distance [m^2]): 'plan_ref' against the reference
+    (every k), 'plan_true' against the executed path (the k whose time it reached)."""
+    t_true, p_true = res.t, res.poses[:, :2]
+    t_ref = np.arange(ref.shape[0]) * ref_dt
     e_ref, e_true, k_ref, k_true = [], [], [], []
     for pr in res.plans:
         K = pr.path.shape[0] - 1
@@ -116,13 +132,16 @@ def path_errors(res: EpisodeResult, ref: np.ndarray, ref_dt: float, model_dt: fl
         if inside.any():
             e_true.append(np.sum((pk[inside] - _interp_path(tk[inside], t_true, p_true)) ** 2, axis=1))
             k_true.append(k[inside])
-    for name, e, ks in (("plan_ref", e_ref, k_ref), ("plan_true", e_true, k_true)):
-        e2, kk = (np.concatenate(e), np.concatenate(ks)) if e else (np.zeros(0), np.zeros(0, int))
-        out[name] = float(np.sqrt(np.mean(e2))) if e2.size else float("nan")
-        if seg_steps is not None:
-            m = kk <= seg_steps
-            out[name + "_seg"] = float(np.sqrt(np.mean(e2[m]))) if m.any() else float("nan")
-    return out
+
+    def cat(ks: list[np.ndarray], es: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        return (np.concatenate(ks), np.concatenate(es)) if es else (np.zeros(0, int), np.zeros(0))
+
+    return {"plan_ref": cat(k_ref, e_ref), "plan_true": cat(k_true, e_true)}
+
+
+def segment_steps(cfg: EvaluateConfig, model_dt: float) -> int:
+    """Model steps of a plan executed before the next replanning (the '_seg' metrics' k range)."""
+    return max(1, int(round(1.0 / (cfg.controller.replan_hz * model_dt))))
 
 
 def _path_length(p: np.ndarray) -> float:
@@ -300,8 +319,7 @@ def run_following_episode(
 def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: InternalModel, res: EpisodeResult, ref_dt: float, cfg: EvaluateConfig,
                     iteration: int = 1) -> EpisodeMetrics:
     assert res.reference is not None, "episode_metrics needs a trajectory-following episode (with a reference)"
-    seg = max(1, int(round(1.0 / (cfg.controller.replan_hz * model.dt))))  # model steps a plan is executed for
-    err = path_errors(res, res.reference, ref_dt, model.dt, seg_steps=seg)
+    err = path_errors(res, res.reference, ref_dt, model.dt, seg_steps=segment_steps(cfg, model.dt))
     # feature_u holds what the model searched (h, or the action for sas'/zaz') at each model step
     rec = reconstruction_rms(model, res.features, res.feature_u, window=cfg.recon_window, generator=torch.Generator().manual_seed(seed))
     return EpisodeMetrics(

@@ -40,6 +40,16 @@ MODEL_NAMES = {e.name: e.facts["display"] for e in MODELS}
 REPORT_DIR = "report"
 
 
+def _elbo_r4(a: Any) -> Any:
+    """A DISH fit's held-out ELBO at R = 4: its own held-out ELBO when it was fitted at R = 4 (the
+    default), `held_elbo_r4` when fitted at fewer passes; None for the baselines and where unknown."""
+    m = a.metrics
+    if "held_elbo_r4" in m:
+        return m["held_elbo_r4"]
+    R = a.manifest.get("config", {}).get("fit_latent", {}).get("apiae", {}).get("R", 4)
+    return m.get("held_elbo") if R == 4 else None
+
+
 def _f(v: Any, nd: int = 3) -> str:
     if v is None or v == "":
         return "–"
@@ -186,7 +196,7 @@ class Report:
             model = str(m.get("model") or a.manifest.get("variant"))  # str: as the table would print it
             rows.append([self.use(a), model_label(model, it), m.get("epochs", "–"), m.get("stopped", "–"),
                          _f(m.get("held_recon_rms")), _f(m.get("root_err_1s")), _f(m.get("root_err_5s")),
-                         _f(m.get("held_elbo"), 1), _f(m.get("held_elbo_first_pass"), 1),
+                         _f(_elbo_r4(a), 1), _f(m.get("held_elbo_first_pass"), 1),
                          m.get("warm_start", "scratch")])
             for name, alt in (("curve.png", "fit curve"), ("latent.png", "latent space"), ("rollouts.png", "rollouts")):
                 g = self.fig(a, name, f"{alt}: {model_label(model, it)}")

@@ -122,6 +122,12 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     return _summary(w.metrics, fc, w.final / MODEL_FILE)
 
 
+def _at_r4(m: dict[str, Any]) -> str:
+    """The held-out ELBO at the paper's R = 4 of a fit run at fewer passes, as a clause ('' otherwise)."""
+    return (f"; {m['held_elbo_r4']:.2f} at R = 4, the adaptations run at evaluation"
+            if "held_elbo_r4" in m else "")
+
+
 def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
     lines = [f"model: {model_path}",
              f"{m['epochs']} epochs (stopped by {m['stopped']}, best at {m['best_epoch']}); held-out recon RMS "
@@ -129,7 +135,7 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
              f"median {m['windows_per_s_median']:.0f} windows/s"]
     if "held_elbo" in m:
         lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1){_tempered(fc)}")
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1){_at_r4(m)}{_tempered(fc)}")
     if "held_path_mse" in m:
         lines.append(f"objective: -ELBO + {fc.path_loss_weight:g} x path MSE; held-out path MSE {m['held_path_mse']:.4f} m^2, "
                      f"RMS at {fc.path_horizon_s:g} s {m['held_path_rms_end']:.3f} m")
@@ -200,7 +206,7 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
     ]
     if "held_elbo" in m:
         lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass){_tempered(fc)}")
+                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass){_at_r4(m)}{_tempered(fc)}")
     if fc.path_loss_weight is not None:
         lines.append(f"- objective: minus the ELBO plus {fc.path_loss_weight:g} nats per m^2 of the open-loop path MSE "
                      f"over {fc.path_horizon_s:g} s ({fc.path_starts} training starts per step, every "

@@ -159,3 +159,14 @@ def test_an_absolute_tolerance_keeps_a_fit_far_from_convergence_going():
     plain = _hashed_config(_cfg())
     assert "early_stop_min_delta_abs" not in plain
     assert _hashed_config(_cfg(early_stop_min_delta_abs=3.0))["early_stop_min_delta_abs"] == 3.0
+
+
+def test_a_fit_at_fewer_passes_also_reports_its_held_out_elbo_at_the_papers_r(data):
+    train, held = data
+    one = fit(train, held, _cfg(apiae=APIAEConfig(K=6, L=8, R=1), epochs=2, early_stop_patience=None))
+    m = one.metrics
+    # R = 1: the ELBO is the first pass's; at R = 4 the three adaptations can only tighten the bound
+    assert m["held_elbo"] == pytest.approx(m["held_elbo_first_pass"])
+    assert math.isfinite(m["held_elbo_r4"]) and m["held_elbo_r4"] > m["held_elbo"]
+    four = fit(train, held, _cfg(apiae=APIAEConfig(K=6, L=8, R=4), epochs=2, early_stop_patience=None))
+    assert "held_elbo_r4" not in four.metrics  # its own held_elbo is at R = 4

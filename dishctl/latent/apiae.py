@@ -263,9 +263,10 @@ class DishModel(InternalModel):
         return loss, {"loss": loss.item(), **stats}
 
     @torch.no_grad()
-    def evaluate(self, batch: Any, generator: torch.Generator | None = None) -> dict[str, float]:
-        """Held-out ELBO (last and first pass) and posterior-mean reconstruction RMS."""
-        x_hat, _, res = self.reconstruct_normalised(batch.xn, batch.h, generator)
+    def evaluate(self, batch: Any, generator: torch.Generator | None = None, R: int | None = None) -> dict[str, float]:
+        """Held-out ELBO (last and first pass) and posterior-mean reconstruction RMS, with R passes
+        (None: the model's own cfg.R)."""
+        x_hat, _, res = self.reconstruct_normalised(batch.xn, batch.h, generator, R=R)
         err = x_hat - batch.xn
         return {
             "elbo": float(res.elbo.mean()),

@@ -13,6 +13,8 @@ from pydantic import Field, model_validator
 from dishctl._base import StrictModel
 from dishctl.registry import DISH, MODELS
 
+PAPER_R = 4  # path-integral passes of the paper's DISH fits (DESIGN.md; the authors' code runs 1)
+
 
 class APIAEConfig(StrictModel):
     """The DISH internal model: latent SDE + Gaussian generative net + backward-RNN inference."""
@@ -21,7 +23,8 @@ class APIAEConfig(StrictModel):
     n_h: int = Field(1, gt=0, description="Command dimension; also the control/noise dimension of the SDE (paper: 1).")
     K: int = Field(10, ge=2, description="Time steps per training window (paper: 10).")
     L: int = Field(32, ge=1, description="Sampled latent trajectories per window (paper: 32).")
-    R: int = Field(4, ge=1, description="Path-integral passes; R-1 adaptations (paper: 4).")
+    R: int = Field(PAPER_R, ge=1, description="Path-integral passes; R-1 adaptations (paper: 4). A fit at fewer "
+                   "also reports its held-out ELBO at 4 (`held_elbo_r4`), the adaptations run at evaluation.")
     dt: float = Field(0.1, gt=0, description="Model time step in seconds (paper: 0.1).")
     noise_dt: float | None = Field(
         None, gt=0, description="Variance of the SDE's noise increment per step, in units of the command: "

@@ -28,7 +28,7 @@ from torch import Tensor
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
 from dishctl.latent.base import InternalModel
-from dishctl.latent.config import FitLatentConfig
+from dishctl.latent.config import PAPER_R, FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.pathloss import PathStarts, held_path_metrics, path_starts
 from dishctl.latent.rollouts import EpisodeSequence, WindowSet
@@ -99,8 +99,10 @@ def _check_windows(ws: WindowSet, cfg: FitLatentConfig, what: str) -> None:
             raise DataError(f"{what}: {name} holds NaN/inf")
 
 
-def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: int = 256) -> dict[str, float]:
-    """Held-out metrics averaged over `data` (window-weighted), with a generator seeded by `seed`."""
+def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: int = 256,
+             **kw: Any) -> dict[str, float]:
+    """Held-out metrics averaged over `data` (window-weighted), with a generator seeded by `seed`;
+    `kw` goes to the model's `evaluate` (DISH: R, the path-integral passes)."""
     gen = torch.Generator().manual_seed(int(seed))
     acc: dict[str, float] = {}
     n = len(data)
@@ -109,7 +111,7 @@ def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: i
         for i in range(0, n, batch_size):
             b = data.batch(slice(i, i + batch_size))
             w = b.xn.shape[0] / n
-            for k, v in model.evaluate(b, gen).items():
+            for k, v in model.evaluate(b, gen, **kw).items():
                 # RMS values are averaged as mean squares
                 acc[k] = acc.get(k, 0.0) + w * (v * v if "rms" in k else v)
     model.train()
@@ -252,6 +254,10 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     if best_state is not None and (cfg.early_stop_patience is not None or cfg.select_on != "objective"):
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
     final = evaluate(model, ho, seed=cfg.seed + 12345)
+    if model.kind == DISH and cfg.apiae.R < PAPER_R:
+        # a fit at fewer passes (the authors' R = 1) is also judged at the paper's R, with the
+        # adaptations run at evaluation, so that its ELBO reads beside the R = 4 fits'
+        final["elbo_r4"] = evaluate(model, ho, seed=cfg.seed + 12345, R=PAPER_R)["elbo"]
     if paths[1] is not None:
         final.update(held_path_metrics(model, paths[1]))
     metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))

@@ -28,6 +28,7 @@ from typing import Any, Iterable
 
 from dishctl import __version__
 from dishctl.errors import ArtifactError, ConfigError
+from dishctl.latent.config import PAPER_R
 from dishctl.planning.evaluate import METRICS, PAPER_COMP1, PAPER_COMP2, TRUE_PATH_METRICS
 from dishctl.registry import DISH, MODELS
 from dishctl.registry import TASKS as TASK_NAMES
@@ -46,8 +47,8 @@ def _elbo_r4(a: Any) -> Any:
     m = a.metrics
     if "held_elbo_r4" in m:
         return m["held_elbo_r4"]
-    R = a.manifest.get("config", {}).get("fit_latent", {}).get("apiae", {}).get("R", 4)
-    return m.get("held_elbo") if R == 4 else None
+    R = a.manifest.get("config", {}).get("fit_latent", {}).get("apiae", {}).get("R", PAPER_R)
+    return m.get("held_elbo") if R == PAPER_R else None
 
 
 def _f(v: Any, nd: int = 3) -> str:

@@ -122,6 +122,11 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     return _summary(w.metrics, fc, w.final / MODEL_FILE)
 
 
+def _first_pass(m: dict[str, Any], R: int, note: str = "") -> str:
+    """The first pass's held-out ELBO, as a clause; '' at R = 1, where it is the ELBO itself."""
+    return f" ({m['held_elbo_first_pass']:.2f} at R = 1{note})" if R != 1 else ""
+
+
 def _at_r4(m: dict[str, Any]) -> str:
     """The held-out ELBO at the paper's R = 4 of a fit run at fewer passes, as a clause ('' otherwise)."""
     return (f"; {m['held_elbo_r4']:.2f} at R = 4, the adaptations run at evaluation"
@@ -134,8 +139,8 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
              f"{m['held_recon_rms']:.3f} (fraction of feature std), {m['held_recon_rms_raw']:.4f} raw; "
              f"median {m['windows_per_s_median']:.0f} windows/s"]
     if "held_elbo" in m:
-        lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1){_at_r4(m)}{_tempered(fc)}")
+        lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R}"
+                     f"{_first_pass(m, fc.apiae.R)}{_at_r4(m)}{_tempered(fc)}")
     if "held_path_mse" in m:
         lines.append(f"objective: -ELBO + {fc.path_loss_weight:g} x path MSE; held-out path MSE {m['held_path_mse']:.4f} m^2, "
                      f"RMS at {fc.path_horizon_s:g} s {m['held_path_rms_end']:.3f} m")
@@ -205,8 +210,8 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
         f"- held-out reconstruction RMS: {m['held_recon_rms']:.4f} of the feature std ({m['held_recon_rms_raw']:.4f} raw)",
     ]
     if "held_elbo" in m:
-        lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R} "
-                     f"({m['held_elbo_first_pass']:.2f} at R = 1, the first pass){_at_r4(m)}{_tempered(fc)}")
+        lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R}"
+                     f"{_first_pass(m, fc.apiae.R, ', the first pass')}{_at_r4(m)}{_tempered(fc)}")
     if fc.path_loss_weight is not None:
         lines.append(f"- objective: minus the ELBO plus {fc.path_loss_weight:g} nats per m^2 of the open-loop path MSE "
                      f"over {fc.path_horizon_s:g} s ({fc.path_starts} training starts per step, every "

@@ -176,7 +176,7 @@ def test_the_card_and_the_report_read_the_r4_elbo_under_its_own_heading():
     from types import SimpleNamespace
 
     from dishctl.report import _elbo_r4
-    from stages.fit_latent import _at_r4
+    from stages.fit_latent import _at_r4, _first_pass
 
     def art(R, **m):
         return SimpleNamespace(metrics={"held_elbo": -20.0, **m},
@@ -187,3 +187,6 @@ def test_the_card_and_the_report_read_the_r4_elbo_under_its_own_heading():
     assert _elbo_r4(art(1, held_elbo_r4=-9.0)) == -9.0
     assert _at_r4({"held_elbo_r4": -9.0}) == "; -9.00 at R = 4, the adaptations run at evaluation"
     assert _at_r4({"held_elbo": -20.0}) == ""
+    # the first pass's bound is named beside an R = 4 fit's, and not repeated for an R = 1 fit's own
+    assert _first_pass({"held_elbo_first_pass": -30.0}, 4) == " (-30.00 at R = 1)"
+    assert _first_pass({"held_elbo_first_pass": -20.0}, 1) == ""

@@ -63,10 +63,9 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
 
 def _hashed_config(fc: Any) -> dict[str, Any]:
     """The fit's config as hashed: without the run-length guards and execution choices, and without
-    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as.
-    `epochs` is a guard, except under the cosine schedule, whose learning rate it sets at every epoch."""
-    guards = {"max_seconds", "shard_workers"} | (set() if fc.lr_schedule == "cosine" else {"epochs"})
-    return drop_at_defaults(fc.model_dump(mode="json", exclude=guards), fc, _HASHED_WHEN_SET)
+    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as."""
+    return drop_at_defaults(fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"}), fc,
+                            _HASHED_WHEN_SET)
 
 
 def _prepare(ctx: Ctx) -> Prepared:

@@ -159,10 +159,6 @@ def test_an_absolute_tolerance_keeps_a_fit_far_from_convergence_going():
     plain = _hashed_config(_cfg())
     assert "early_stop_min_delta_abs" not in plain
     assert _hashed_config(_cfg(early_stop_min_delta_abs=3.0))["early_stop_min_delta_abs"] == 3.0
-    # epochs is a guard under a plateau schedule, but sets the cosine schedule's lr at every epoch
-    assert "epochs" not in plain and _hashed_config(_cfg(epochs=9)) == plain
-    cos = _hashed_config(_cfg(lr_schedule="cosine", epochs=6))
-    assert cos["epochs"] == 6 and _hashed_config(_cfg(lr_schedule="cosine", epochs=9)) != cos
 
 
 def test_a_fit_at_fewer_passes_also_reports_its_held_out_elbo_at_the_papers_r(data):

@@ -63,7 +63,8 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
 
 def _hashed_config(fc: Any) -> dict[str, Any]:
     """The fit's config as hashed: without the run-length guards and execution choices, and without
-    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as."""
+    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as.
+    `_prepare` adds `epochs` back: it is part of the identity (the cosine schedule's length)."""
     return drop_at_defaults(fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"}), fc,
                             _HASHED_WHEN_SET)
 

@@ -62,10 +62,10 @@ _HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_
 
 
 def _hashed_config(fc: Any) -> dict[str, Any]:
-    """The fit's config as hashed: without the run-length guards and execution choices, and without
+    """The fit's config as hashed: without the wall-time guard and the execution choice, and without
     each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as.
-    `_prepare` adds `epochs` back: it is part of the identity (the cosine schedule's length)."""
-    return drop_at_defaults(fc.model_dump(mode="json", exclude={"epochs", "max_seconds", "shard_workers"}), fc,
+    `epochs` stays: it is part of the identity (the cosine schedule's length)."""
+    return drop_at_defaults(fc.model_dump(mode="json", exclude={"max_seconds", "shard_workers"}), fc,
                             _HASHED_WHEN_SET)
 
 
@@ -74,7 +74,6 @@ def _prepare(ctx: Ctx) -> Prepared:
     ctx.state["fit"] = fc
     config: dict[str, Any] = {"fit_latent": _hashed_config(fc),
               "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
-    config["fit_latent"]["epochs"] = fc.epochs
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 

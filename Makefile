@@ -19,9 +19,9 @@ install: $(BIN)/dishctl
 demo: install
 	$(BIN)/dishctl pipeline --config configs/smoke.yaml --run smoke
 
-# ruff (lint) over the library and the stages; mypy over the modules listed in pyproject.toml
+# ruff (lint) over the library, the stages, the benchmarks and the tests; mypy over the modules listed in pyproject.toml
 lint: install
-	$(BIN)/ruff check dishctl stages
+	$(BIN)/ruff check dishctl stages benchmarks tests
 	$(BIN)/mypy
 
 test: install lint

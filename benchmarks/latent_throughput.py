@@ -88,7 +88,7 @@ def naive_step_factory(B: int, K: int, n_x: int, L: int, R: int, seed: int, x=No
             sighat = torch.exp(self.ls_l(hN[0]))[:, None, None] + 1e-9
             uff = self.u_l(torch.cat([hs[:, 1:], hs[:, :-1]], -1))[:, None]  # (B,1,K-1,n_u)
             xs = x[:, None]  # (B,1,K,n_x)
-            for r in range(R):
+            for _ in range(R):
                 z0 = muhat + sighat.sqrt() * torch.randn(B, L, 1, n_z)
                 dw = torch.randn(B, L, K - 1, n_u) * math.sqrt(dt)
                 zseq, dwseq = z0, torch.zeros(B, L, 1, n_u)
@@ -279,7 +279,7 @@ def breakdown(args: argparse.Namespace) -> None:
         "  forward + backward": t_fb,
         "  optimiser (Adam)": t_opt,
         f"  generative net + likelihood, fwd+bwd ({n_calls} calls)": t_nll_fb * n_calls,
-        f"    of which forward": t_nll_f * n_calls,
+        "    of which forward": t_nll_f * n_calls,
         f"  locally linear dynamics, fwd+bwd ({(K - 1) * R} calls)": t_dyn_fb * (K - 1) * R,
     }
     rest = t_fb - t_nll_fb * n_calls - t_dyn_fb * (K - 1) * R

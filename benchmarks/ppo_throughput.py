@@ -26,9 +26,9 @@ import numpy as np
 
 def _bare(kind: str, steps: int, seed: int, q) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from dishctl.rl.config import ImitateConfig
     from dishctl.rl.envs import make_env
     from dishctl.rl.train import env_spec_of
-    from dishctl.rl.config import ImitateConfig
 
     spec = env_spec_of(ImitateConfig(env_kind=kind))
     env = make_env(spec)
@@ -104,7 +104,6 @@ def main() -> None:
     # load hits baseline and loop alike; the ratio uses their mean
     configs = [("local", 1), ("local", 2)] + ([] if args.no_ray else [("ray", 2)])
     results = {}
-    bare: dict[str, list[float]] = {}
     for backend, n in configs:
         before = bare_rate(args.env, n, args.bare_steps)
         try:

@@ -47,7 +47,6 @@ from dishctl.sim.config import EnvConfig  # noqa: E402
 from dishctl.sim.env import HumanoidImitationEnv  # noqa: E402
 from dishctl.sim.kinematics import load_humanoid, set_pose  # noqa: E402
 
-
 CLIP = "humanoid3d_walk"
 EPISODE = 60
 # Timer for the variants: process CPU time by default (other processes on a shared machine then

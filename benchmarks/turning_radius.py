@@ -87,7 +87,9 @@ def main() -> None:
     for h in args.commands:
         rs = [r for r in rows if r["h"] == h]
         ok = [r for r in rs if math.isfinite(r["yaw_dps"])]
-        f = lambda k: (float(np.mean([r[k] for r in ok])), float(np.std([r[k] for r in ok]))) if ok else (math.nan, math.nan)
+        def f(k: str, ok: list = ok) -> tuple[float, float]:
+            return (float(np.mean([r[k] for r in ok])), float(np.std([r[k] for r in ok]))) if ok else (math.nan, math.nan)
+
         yaw, spd, rr, rc = f("yaw_dps"), f("speed"), f("r_ratio"), f("r_circle")
         uturn = 2 * min(rr[0], rc[0]) + 2 * args.body_radius
         summary.append({"h": h, "episodes": len(rs), "falls": sum(r["fell"] for r in rs), "yaw_dps": yaw, "speed": spd,

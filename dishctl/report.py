@@ -132,9 +132,13 @@ class Report:
         return f"![{alt}](fig/{dest})"
 
     def stale_inputs(self, art: Artifact) -> list[str]:
-        """Inputs whose current artifact differs from the version this one was made from."""
+        """Inputs whose current artifact differs from the version this one was made from. An input with the
+        artifact's own id is the earlier version it continued (a fit warm-started from itself): it was
+        replaced by this one, not left behind, so it is not stale."""
         out = []
         for inp in art.manifest.get("inputs", []):
+            if inp["id"] == art.id:
+                continue
             cur = self.arts.get(inp["id"]) or self._other_run(inp["id"])
             if cur is None:
                 out.append(f"{inp['id']} (no longer present)")
@@ -369,7 +373,8 @@ class Report:
             a = self.used[aid]
             cmd, recorded = made_by(a)
             stale = self.stale_inputs(a)
-            inputs = ", ".join(f"{i['id']} ({i['digest'][:12]})" for i in a.manifest.get("inputs", [])) or "–"
+            inputs = ", ".join(f"{i['id']} ({i['digest'][:12]}{', its own earlier version' if i['id'] == aid else ''})"
+                               for i in a.manifest.get("inputs", [])) or "–"
             rows.append([f"`{aid}`", a.digest[:12], a.manifest.get("finished", "?")[:19],
                          (a.manifest.get("git_commit") or "?")[:10],
                          (cmd if "`" in cmd else f"`{cmd}`") + ("" if recorded else " *(reconstructed)*"), inputs,

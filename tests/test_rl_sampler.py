@@ -3,15 +3,14 @@
 import os
 import signal
 import threading
-import time
 
 import numpy as np
 import pytest
 import torch
 
 from dishctl.rl.config import ToyEnvConfig
-from dishctl.rl.envs import EnvSpec, env_facts
-from dishctl.rl.networks import Actor, Normalizer
+from dishctl.rl.envs import EnvSpec
+from dishctl.rl.networks import Actor
 from dishctl.rl.sampler import InlineSampler, LocalSampler, RolloutWorker, WorkerArgs, WorkerFailure, make_sampler
 
 torch.set_num_threads(1)

@@ -3,7 +3,6 @@
 import torch
 
 from dishctl.config import RunConfig
-
 from dishctl.rl.train import read_log
 from dishctl.store import ArtifactStore
 from stages import imitate

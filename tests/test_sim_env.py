@@ -80,7 +80,7 @@ def test_deepmimic_reward_variant_is_one_on_replay():
 def test_random_actions_fall_and_terminate(env):
     rng = np.random.default_rng(0)
     env.reset(seed=0, options={"task": 1})
-    for k in range(120):
+    for k in range(120):  # noqa: B007  (k after the loop: when it fell)
         a = rng.uniform(layout.ACTION_LOW, layout.ACTION_HIGH)
         obs, r, term, trunc, info = env.step(a)
         if term:
@@ -93,7 +93,7 @@ def test_random_actions_fall_and_terminate(env):
 def test_reference_targets_stay_up_briefly_then_truncate():
     e = HumanoidImitationEnv(EnvConfig(clips=["walker/0walk_forward.txt"], task_h=[[0.0]], episode_seconds=0.2, early_termination=False))
     e.reset(options={"task": 0, "phase": 0.0})
-    for k in range(6):
+    for _ in range(6):
         fr = e.reference.frame(e.clip_time + e.dt)
         obs, r, term, trunc, info = e.step(layout.action_from_pose(fr.joints))
         assert r > 0.5 and not term

@@ -185,3 +185,31 @@ def test_report_lineage_finds_an_input_of_another_run(tmp_path):
     assert Report(store, "main").stale_inputs(art) == []
     shutil.rmtree(src.path)
     assert Report(store, "main").stale_inputs(art) == ["other/iter-1/fit-latent-dish (no longer present)"]
+
+
+def test_report_lineage_does_not_call_a_fit_continued_from_itself_stale(tmp_path):
+    """A fit warm-started from its own earlier version (`--init <its own id> --force`) replaces that version:
+    the lineage names it as its own earlier version, not as a stale input; any other changed input still is."""
+    from dishctl.report import Report
+
+    store = ArtifactStore(tmp_path)
+    key = ArtifactKey(run="main", iteration=1, stage="fit-latent", variant="dish")
+    with store.writer(ArtifactKey(run="main", iteration=1, stage="collect-rollouts"), {"r": 1}) as w:
+        (w.dir / "rollouts.h5").write_bytes(b"r")
+    data = store.get("main/iter-1/collect-rollouts")
+    with store.writer(key, {"a": 1}, [data]) as w:
+        (w.dir / "model.pt").write_bytes(b"first part")
+    first = store.get(key.id)
+    with store.writer(key, {"a": 2}, [data, first], force=True) as w:
+        (w.dir / "model.pt").write_bytes(b"second part")
+    art = store.get(key.id)
+    assert art.digest != first.digest
+    rep = Report(store, "main")
+    assert rep.stale_inputs(art) == []
+    rep.used[key.id] = art
+    row = next(ln for ln in rep.lineage() if ln.startswith(f"| `{key.id}`"))
+    assert f"{key.id} ({first.digest[:12]}, its own earlier version)" in row and row.rstrip(" |").endswith("current")
+    with store.writer(ArtifactKey(run="main", iteration=1, stage="collect-rollouts"), {"r": 2}, force=True) as w:
+        (w.dir / "rollouts.h5").write_bytes(b"new data")
+    assert Report(store, "main").stale_inputs(art) == [
+        f"main/iter-1/collect-rollouts (made from {data.digest[:12]}, now {store.get(data.id).digest[:12]})"]

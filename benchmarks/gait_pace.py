@@ -92,7 +92,8 @@ def gait(env, act, task: int, episodes: int, seconds: float, seed: int, cycle_s:
             if len(d) > 2:
                 periods += list(np.diff(d[:, 0]))
                 strides += list(np.hypot(np.diff(d[:, 1]), np.diff(d[:, 2])))
-    return {"speed": float(np.mean(speeds)), "chord_m": float(np.mean(chords)) if chords else float("nan"), "period_s": float(np.median(periods)) if periods else float("nan"),
+    return {"speed": float(np.mean(speeds)), "chord_m": float(np.mean(chords)) if chords else float("nan"),
+            "period_s": float(np.median(periods)) if periods else float("nan"),
             "stride_m": float(np.median(strides)) if strides else float("nan"),
             "stance_slip": float(np.median(slips)) if slips else float("nan"), "survival_s": float(np.mean(survival)),
             "reward": float(np.mean(rewards)), "root_term": float(np.mean(roots))}

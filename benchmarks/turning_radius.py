@@ -61,6 +61,14 @@ def episode(env, act, h: float, seconds: float, seed: int, phase: float, settle_
             "r_ratio": speed / abs(yaw) if abs(yaw) > 1e-6 else math.inf, "r_circle": circle_fit(S)}
 
 
+def _mean_std(rows: list[dict], key: str) -> tuple[float, float]:
+    """(mean, std) of `key` over the rows; NaNs when there are none."""
+    if not rows:
+        return math.nan, math.nan
+    v = [r[key] for r in rows]
+    return float(np.mean(v)), float(np.std(v))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True, help="imitate artifact folder or checkpoint (latest.pt)")
@@ -87,10 +95,7 @@ def main() -> None:
     for h in args.commands:
         rs = [r for r in rows if r["h"] == h]
         ok = [r for r in rs if math.isfinite(r["yaw_dps"])]
-        def f(k: str, ok: list = ok) -> tuple[float, float]:
-            return (float(np.mean([r[k] for r in ok])), float(np.std([r[k] for r in ok]))) if ok else (math.nan, math.nan)
-
-        yaw, spd, rr, rc = f("yaw_dps"), f("speed"), f("r_ratio"), f("r_circle")
+        yaw, spd, rr, rc = (_mean_std(ok, k) for k in ("yaw_dps", "speed", "r_ratio", "r_circle"))
         uturn = 2 * min(rr[0], rc[0]) + 2 * args.body_radius
         summary.append({"h": h, "episodes": len(rs), "falls": sum(r["fell"] for r in rs), "yaw_dps": yaw, "speed": spd,
                         "r_ratio": rr, "r_circle": rc, "uturn_width": uturn})

@@ -5,13 +5,10 @@ Every user mistake (a `DishError`) becomes one red line and a non-zero exit, nev
 
 from __future__ import annotations
 
-import ctypes
 import inspect
-import io
 import json
 import os
 import sys
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
@@ -45,6 +42,10 @@ _STATE = {"verbose": False}
 def _main(verbose: bool = typer.Option(False, "--verbose", "-v",
                                        help="Show pybullet's own output and full tracebacks of internal errors.")) -> None:
     _STATE["verbose"] = verbose
+    if verbose:  # the library and worker processes read it (dishctl.quiet)
+        from dishctl.quiet import VERBOSE_ENV
+
+        os.environ[VERBOSE_ENV] = "1"
 
 # Options shared by every stage command.
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default configs/humanoid.yaml).")
@@ -87,57 +88,15 @@ def _guard(fn: Callable[[], Any]) -> Any:
         raise typer.Exit(code=1) from None
 
 
-def _flush_c_stdio() -> None:
-    try:
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):
-        pass
-
-
 @contextmanager
 def captured_c_output() -> Iterator[None]:
-    """Route file descriptors 1 and 2 to a scratch file while a stage runs, so pybullet's C-level
-    printing (build banner, `b3Warning ... urdfdom` lines, also from spawned workers, which inherit
-    the descriptors) never reaches the terminal; Python's sys.stdout / sys.stderr (rich tables and
-    progress bars) keep writing to the terminal through duplicates. `--verbose` leaves all as is."""
-    if _STATE["verbose"]:
+    """Keep pybullet's C-level printing (build banner, `b3Warning ... urdfdom` lines, also from
+    spawned workers, which inherit the descriptors) off the terminal while a stage runs; rich tables
+    and progress bars still get through (`dishctl.quiet.quiet_c_output`). `--verbose` leaves all as is."""
+    from dishctl.quiet import quiet_c_output
+
+    with quiet_c_output(enabled=not _STATE["verbose"]):
         yield
-        return
-    saved: dict[int, int] = {}
-    swapped: list[tuple[str, Any]] = []
-    scratch = tempfile.TemporaryFile()
-    try:
-        for fd, name in ((1, "stdout"), (2, "stderr")):
-            stream = getattr(sys, name)
-            try:
-                stream.flush()
-                saved[fd] = os.dup(fd)
-            except (OSError, ValueError):
-                continue
-            try:
-                on_fd = stream.fileno() == fd
-            except (AttributeError, OSError, ValueError, io.UnsupportedOperation):
-                on_fd = False  # e.g. under a test runner: Python-level output is not on the fd
-            if on_fd:
-                clone = io.TextIOWrapper(os.fdopen(os.dup(saved[fd]), "wb"), encoding=getattr(stream, "encoding", None)
-                                         or "utf-8", errors="replace", line_buffering=True, write_through=True)
-                swapped.append((name, stream))
-                setattr(sys, name, clone)
-            os.dup2(scratch.fileno(), fd)
-        yield
-    finally:
-        _flush_c_stdio()
-        for fd, dup in saved.items():
-            os.dup2(dup, fd)
-            os.close(dup)
-        for name, stream in swapped:
-            clone = getattr(sys, name)
-            setattr(sys, name, stream)
-            try:
-                clone.close()
-            except OSError:
-                pass
-        scratch.close()
 
 
 def _preflight(cfg: Any, video: Optional[Path] = None) -> None:

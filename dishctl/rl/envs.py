@@ -7,7 +7,7 @@ holding a physics client ever crosses a process boundary.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -54,45 +54,44 @@ class EnvFacts:
     dt: float
 
 
-def _first_attr(objs, names):
-    for o in objs:
-        for n in names:
-            if o is not None and hasattr(o, n):
-                v = getattr(o, n)
-                return v() if callable(v) else v
-    return None
+class ImitationEnv(Protocol):
+    """What the learner reads of every environment it trains on (HumanoidImitationEnv, CommandToyEnv):
+    sizes, the control step and DeepMimic's action normaliser a_norm = (a + action_offset) * action_scale
+    with the raw action bounds (action_bounds = (low, high), each (n_a,))."""
+
+    @property
+    def observation_size(self) -> int: ...
+    @property
+    def action_size(self) -> int: ...
+    @property
+    def action_offset(self) -> np.ndarray: ...
+    @property
+    def action_scale(self) -> np.ndarray: ...
+    @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
+    @property
+    def dt(self) -> float: ...
+
+
+_PROTOCOL = ("observation_size", "action_size", "action_offset", "action_scale", "action_bounds", "dt")
+
+
+def facts_of(env: ImitationEnv) -> EnvFacts:
+    """The learner's facts of an environment that follows `ImitationEnv`."""
+    missing = [n for n in _PROTOCOL if not hasattr(env, n)]
+    if missing:
+        raise ConfigError(f"environment {type(env).__name__}: lacks {', '.join(missing)} (dishctl.rl.envs.ImitationEnv)")
+    n_a = int(env.action_size)
+    offset, scale = (np.asarray(v, dtype=np.float64).reshape(n_a) for v in (env.action_offset, env.action_scale))
+    lo, hi = (np.asarray(b, dtype=np.float64).reshape(n_a) for b in env.action_bounds)
+    return EnvFacts(n_s=int(env.observation_size), n_a=n_a, a_mean=-offset, a_std=1.0 / scale, a_min=lo, a_max=hi,
+                    dt=float(env.dt))
 
 
 def env_facts(spec: EnvSpec) -> EnvFacts:
-    """Probe one environment (built and closed here) for sizes and action normalisation."""
+    """The facts of the environment `spec` builds (built and closed here)."""
     env = make_env(spec)
     try:
-        obs, _ = env.reset(seed=0, options={"task": 0, "h": np.zeros(1), "phase": None})
-        n_s = int(np.asarray(obs).shape[-1])
-        layout = None
-        if spec.kind == "humanoid":
-            from dishctl.sim import layout as _layout
-
-            layout = _layout
-        offset = _first_attr([env, layout], ["action_offset", "ACTION_OFFSET"])
-        scale = _first_attr([env, layout], ["action_scale", "ACTION_SCALE"])
-        bounds = _first_attr([env], ["action_bounds"])
-        if bounds is None and layout is not None and hasattr(layout, "ACTION_LOW"):
-            bounds = (layout.ACTION_LOW, layout.ACTION_HIGH)
-        n_a = _first_attr([env, layout], ["action_size", "ACTION_SIZE", "n_a"])
-        if offset is None or scale is None:
-            raise ConfigError(f"environment {spec.kind!r}: exposes no action_offset / action_scale (DeepMimic action normaliser)")
-        offset = np.asarray(offset, dtype=np.float64).reshape(-1)
-        scale = np.asarray(scale, dtype=np.float64).reshape(-1)
-        n_a = int(n_a) if n_a is not None else offset.size
-        if bounds is None:
-            lo, hi = -np.inf * np.ones(n_a), np.inf * np.ones(n_a)
-        else:
-            lo, hi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
-        dt = _first_attr([env], ["dt", "control_dt"])
-        if dt is None and "control_hz" in spec.config:
-            dt = 1.0 / float(spec.config["control_hz"])
-        dt = float(dt or 1.0 / 30.0)
-        return EnvFacts(n_s=n_s, n_a=n_a, a_mean=-offset, a_std=1.0 / scale, a_min=lo, a_max=hi, dt=dt)
+        return facts_of(env)
     finally:
         env.close()

@@ -47,6 +47,8 @@ from __future__ import annotations
 import collections
 import itertools
 import math
+import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -54,6 +56,7 @@ import numpy as np
 import pybullet as pb
 
 from dishctl.errors import ConfigError
+from dishctl.quiet import quiet_c_output
 from dishctl.sim import layout
 from dishctl.sim._quat import quat_from_axis_angle
 from dishctl.sim.clips import CycleTransform
@@ -89,13 +92,17 @@ class HumanoidImitationEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
 
-    def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None):
+    def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None,
+                 quiet: bool | None = None):
         if config is None:
             config = EnvConfig()
         elif isinstance(config, dict):
             config = EnvConfig(**config)
         if render_mode not in (None, "rgb_array", "human"):
             raise ConfigError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+        if render_mode == "human" and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+            # pybullet's GUI client ends the whole process when it finds no X server
+            raise ConfigError("render_mode 'human' needs a display (DISPLAY is not set); use 'rgb_array'")
         self.config = config
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=config.control_hz)
@@ -114,33 +121,35 @@ class HumanoidImitationEnv(gym.Env):
             self._step_rm = (root_motion_index(config.features), root_motion_sign(config.features))
         self._poses: collections.deque = collections.deque(maxlen=config.root_motion_steps + 1)
 
-        self.client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
-        c = self.client
-        pb.setGravity(0, -9.8, 0, physicsClientId=c)
-        pb.setPhysicsEngineParameter(numSolverIterations=config.solver_iterations, physicsClientId=c)
-        # Each stepSimulation call advances one PD period of physics_hz/pd_hz Bullet steps; applied
-        # torques persist over the internal steps and are cleared after the call.
-        pd_hz = config.pd_hz or config.physics_hz
-        pb.setPhysicsEngineParameter(
-            fixedTimeStep=1.0 / pd_hz, numSubSteps=config.physics_hz // pd_hz, physicsClientId=c
-        )
-        import pybullet_data
+        # pybullet's connect and URDF loading print at C level (urdfdom warnings): quiet unless asked
+        with quiet_c_output(enabled=quiet):
+            self.client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
+            c = self.client
+            pb.setGravity(0, -9.8, 0, physicsClientId=c)
+            pb.setPhysicsEngineParameter(numSolverIterations=config.solver_iterations, physicsClientId=c)
+            # Each stepSimulation call advances one PD period of physics_hz/pd_hz Bullet steps; applied
+            # torques persist over the internal steps and are cleared after the call.
+            pd_hz = config.pd_hz or config.physics_hz
+            pb.setPhysicsEngineParameter(
+                fixedTimeStep=1.0 / pd_hz, numSubSteps=config.physics_hz // pd_hz, physicsClientId=c
+            )
+            import pybullet_data
 
-        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
-        z2y = pb.getQuaternionFromEuler([-math.pi * 0.5, 0, 0])
-        self.plane = pb.loadURDF("plane_implicit.urdf", [0, 0, 0], z2y, useMaximalCoordinates=True, physicsClientId=c)
-        pb.changeDynamics(self.plane, -1, lateralFriction=config.friction, physicsClientId=c)
-        if render_mode == "human":
-            pb.configureDebugVisualizer(pb.COV_ENABLE_Y_AXIS_UP, 1, physicsClientId=c)
-        self.humanoid = load_humanoid(c, self_collision=config.self_collision, friction=config.friction)
-        self.masses = link_masses(c, self.humanoid)  # (16,) base + links
-        self._mass_links = self.masses[1:] / self.masses.sum()
-        self._mass_base = self.masses[0] / self.masses.sum()
+            pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+            z2y = pb.getQuaternionFromEuler([-math.pi * 0.5, 0, 0])
+            self.plane = pb.loadURDF("plane_implicit.urdf", [0, 0, 0], z2y, useMaximalCoordinates=True, physicsClientId=c)
+            pb.changeDynamics(self.plane, -1, lateralFriction=config.friction, physicsClientId=c)
+            if render_mode == "human":
+                pb.configureDebugVisualizer(pb.COV_ENABLE_Y_AXIS_UP, 1, physicsClientId=c)
+            self.humanoid = load_humanoid(c, self_collision=config.self_collision, friction=config.friction)
+            self.masses = link_masses(c, self.humanoid)  # (16,) base + links
+            self._mass_links = self.masses[1:] / self.masses.sum()
+            self._mass_base = self.masses[0] / self.masses.sum()
 
-        self.references = [
-            ReferenceMotion(p, grid_per_frame=config.reference_grid_per_frame, loop_heading=config.loop_heading)
-            for p in config.clips
-        ]
+            self.references = [
+                ReferenceMotion(p, grid_per_frame=config.reference_grid_per_frame, loop_heading=config.loop_heading)
+                for p in config.clips
+            ]
         self._fall_links = frozenset(config.fall_contact_bodies)
         self._obstacles: set[int] = set()
 
@@ -154,6 +163,13 @@ class HumanoidImitationEnv(gym.Env):
             low=layout.ACTION_LOW.astype(np.float32), high=layout.ACTION_HIGH.astype(np.float32), dtype=np.float32
         )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(layout.STATE_SIZE,), dtype=np.float32)
+        # The env protocol the learner reads (dishctl.rl.envs.ImitationEnv): sizes, the DeepMimic
+        # action normaliser a_norm = (a + action_offset) * action_scale, and the raw action bounds.
+        self.observation_size = layout.STATE_SIZE
+        self.action_size = layout.ACTION_SIZE
+        self.action_offset = layout.ACTION_OFFSET.copy()
+        self.action_scale = layout.ACTION_SCALE.copy()
+        self.action_bounds = (layout.ACTION_LOW.copy(), layout.ACTION_HIGH.copy())
 
         self.task = 0
         self.h = np.asarray(config.task_h[0], dtype=np.float64)
@@ -458,3 +474,68 @@ class HumanoidImitationEnv(gym.Env):
             info["features"][idx] = step_root_motion(self._poses[0], pose, self.dt * (self._poses.maxlen - 1)) * sign
         self._last = {"reward": float(r)}
         return obs, info
+
+
+class HumanoidImitationNormalizedEnv(HumanoidImitationEnv):
+    """`HumanoidImitationEnv` as gymnasium's and Stable-Baselines3's defaults expect it
+    (`dish/HumanoidImitationNormalized-v0`): actions in [-1, 1]^36 and a finite observation box.
+
+    Action: a_norm in DeepMimic's normalised units, clipped to [-1, 1]; the PD targets are
+    a = a_norm / ACTION_SCALE - ACTION_OFFSET (DeepMimic's action normaliser, layout.py), so the unit
+    box spans one normaliser std about DeepMimic's offset (for the spherical angles about the bounds
+    ACTION_LOW / ACTION_HIGH: e.g. +-4.8 rad at the chest).
+    Observation: the same 197-D state s, in a box whose bounds are known facts where there are
+    some (phase in [0, 1], quaternion w in [0, 1] and x, y, z in [-1, 1], each link's COM within its
+    kinematic chain length of the root, root height >= 0) and stated limits where physics has none
+    (root height <= OBS_MAX_HEIGHT m, linear speeds OBS_MAX_LIN_VEL m/s, angular OBS_MAX_ANG_VEL
+    rad/s per component, several times what random actions reach: 14 m/s, 105 rad/s); the returned s
+    is clipped to the box (info['features'] keeps the unclipped values).
+    """
+
+    OBS_MAX_HEIGHT = 10.0
+    OBS_MAX_LIN_VEL = 100.0
+    OBS_MAX_ANG_VEL = 1000.0
+
+    def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None,
+                 quiet: bool | None = None):
+        super().__init__(config, render_mode, quiet)
+        n_a = layout.ACTION_SIZE
+        self._raw_scale, self._raw_offset = layout.ACTION_SCALE.copy(), layout.ACTION_OFFSET.copy()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_a,), dtype=np.float32)
+        self.action_offset, self.action_scale = np.zeros(n_a), np.ones(n_a)
+        self.action_bounds = (-np.ones(n_a), np.ones(n_a))
+        low, high = self._state_bounds()
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._obs_low, self._obs_high = self.observation_space.low, self.observation_space.high
+
+    def _state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) (197,) float32: see the class docstring."""
+        c, hum = self.client, self.humanoid
+        reach = {-1: 0.0}  # link -> bound on |COM - base| along its chain (joint offsets + COM offsets)
+        for j in range(pb.getNumJoints(hum, physicsClientId=c)):
+            info = pb.getJointInfo(hum, j, physicsClientId=c)
+            inertial = pb.getDynamicsInfo(hum, j, physicsClientId=c)[3]
+            reach[j] = reach[info[16]] + float(np.linalg.norm(info[14])) + float(np.linalg.norm(inertial))
+        high = np.empty(layout.STATE_SIZE)
+        low = np.empty(layout.STATE_SIZE)
+        low[0], high[0] = 0.0, 1.0
+        low[1], high[1] = 0.0, self.OBS_MAX_HEIGHT
+        pose_hi = high[layout.STATE_POSE].reshape(layout.N_LINKS, 7)
+        pose_hi[:, 0:3] = np.array([reach[j] for j in range(layout.N_LINKS)])[:, None] * 1.01 + 1e-3
+        pose_hi[:, 3:7] = 1.0
+        high[layout.STATE_POSE] = pose_hi.reshape(-1)
+        pose_lo = -pose_hi
+        pose_lo[:, 3] = 0.0  # w >= 0 (state_from_links picks the sign)
+        low[layout.STATE_POSE] = pose_lo.reshape(-1)
+        vel_hi = np.empty((layout.N_LINKS, 6))
+        vel_hi[:, 0:3], vel_hi[:, 3:6] = self.OBS_MAX_LIN_VEL, self.OBS_MAX_ANG_VEL
+        high[layout.STATE_VEL], low[layout.STATE_VEL] = vel_hi.reshape(-1), -vel_hi.reshape(-1)
+        return low.astype(np.float32), high.astype(np.float32)
+
+    def step(self, a):
+        a_norm = np.clip(np.asarray(a, dtype=np.float64).reshape(layout.ACTION_SIZE), -1.0, 1.0)
+        return super().step(a_norm / self._raw_scale - self._raw_offset)
+
+    def _observe(self, fell: bool, collision: bool):
+        obs, info = super()._observe(fell, collision)
+        return np.clip(obs, self._obs_low, self._obs_high), info

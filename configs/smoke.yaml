@@ -50,4 +50,4 @@ navigate:
 
 pipeline:
   models: [dish]
-  maps: [bugtrap]
+  navigate: [{map: bugtrap}]

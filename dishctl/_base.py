@@ -94,8 +94,39 @@ class StrictModel(BaseModel):
 
 
 def _deep_merge(base: dict, over: dict) -> dict:
-    """`over` laid on `base`, recursing where both hold a mapping."""
+    """`over` laid on `base`, recursing where both hold a mapping; a mapping that names another `kind`
+    (another registered variant, with fields of its own) replaces the one under it."""
+    if "kind" in over and over["kind"] != base.get("kind", over["kind"]):
+        return dict(over)
     out = dict(base)
     for k, v in over.items():
         out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+#: `json_schema_extra` of a field that says how, or how long, a stage computes rather than what it
+#: makes (threads, workers, wall-time guards, a sample target that an artifact is extended to): it is
+#: left out of the artifact's identity, so changing it never makes a finished artifact stale.
+EXECUTION: dict[str, Any] = {"identity": False}
+
+
+def _identity_exclude(model: BaseModel) -> dict[str, Any]:
+    """The `model_dump(exclude=...)` mapping of the EXECUTION fields of `model`, nested models included."""
+    out: dict[str, Any] = {}
+    for name, field in type(model).model_fields.items():
+        extra = field.json_schema_extra
+        if isinstance(extra, dict) and extra.get("identity") is False:
+            out[name] = True
+            continue
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            sub = _identity_exclude(value)
+            if sub:
+                out[name] = sub
+    return out
+
+
+def identity_dump(model: BaseModel) -> dict[str, Any]:
+    """A config section as it enters an artifact's config hash: the whole resolved section, defaults
+    included, without the fields marked EXECUTION."""
+    return model.model_dump(mode="json", exclude=_identity_exclude(model) or None)

@@ -14,7 +14,9 @@ YAML layout (every section optional; defaults are the paper's values)::
     fit_latent: {...}       # dishctl.latent.config.FitLatentConfig (apiae, baseline, ...)
     evaluate:   {...}       # dishctl.planning.config.EvaluateConfig (planner, controller)
     navigate:   {...}       # dishctl.planning.config.NavigateConfig (planner, controller)
+    follow:     {...}       # dishctl.planning.follow_config.FollowConfig (a user's path)
     pipeline:   {...}       # which models and maps `dishctl pipeline` runs
+    later_iterations: {...} # settings laid over the sections above at iterations l >= 2
 
 Override any field from the CLI with `--set imitate.ppo.batch_size=1024`.
 """
@@ -22,20 +24,27 @@ Override any field from the CLI with `--set imitate.ppo.batch_size=1024`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from dishctl._base import StrictModel
-from dishctl.configio import load_config
+from dishctl._base import StrictModel, _deep_merge
+from dishctl.configio import build_model, load_config
 from dishctl.errors import ConfigError
 from dishctl.latent.config import CollectConfig, FitLatentConfig
 from dishctl.planning.config import CommandPlannerConfig, EvaluateConfig, NavigateConfig
-from dishctl.registry import DISH, MODELS
+from dishctl.planning.follow_config import FollowConfig
+from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.rl.config import ImitateConfig
 from dishctl.sim.config import EnvConfig
 
 MAX_ITERATIONS = 10  # the cap of L (`-L`) and of `--iter`
+#: The config schema version, part of every artifact's identity: bump it when a change of the config's
+#: shape or meaning is meant to make every artifact made before it stale.
+CONFIG_SCHEMA_VERSION = 2
+#: The config schema version, part of every artifact's identity: bump it when a change of the config's
+#: shape or meaning is meant to make every artifact made before it stale.
+CONFIG_SCHEMA_VERSION = 2
 
 
 def check_iteration(iteration: int, flag: str = "--iter") -> int:
@@ -46,15 +55,38 @@ def check_iteration(iteration: int, flag: str = "--iter") -> int:
     return iteration
 
 
+GoalKind = Literal["euclidean", "geodesic"]  # the registered goal distances (dishctl.planning.config.GOAL_DISTANCES)
+
+
+class NavigateSpec(StrictModel):
+    """The navigations `dishctl pipeline` runs on one map at every iteration."""
+
+    map: str = Field(description="Map YAML path, or a bare name resolved against configs/maps/.")
+    planners: list[Annotated[str, PLANNERS.validator()]] = Field(
+        default_factory=lambda: [PARTICLE], description="Planners, each its own artifact ('greedy' = the no-planning baseline).")
+    goals: list[GoalKind] = Field(
+        default_factory=lambda: list[GoalKind](["euclidean"]), description="Goal distances of the reward (navigate --goal), each its own artifact.")
+
+
 class PipelineConfig(StrictModel):
-    """What `dishctl pipeline` runs after the imitate -> collect -> fit loop."""
+    """What `dishctl pipeline` runs around the imitate -> collect -> fit loop."""
 
     models: list[Annotated[str, MODELS.validator()]] = Field(
-        default_factory=lambda: [DISH], description="Internal models fitted at every iteration."
-    )
-    evaluate: bool = Field(True, description="Run `evaluate` on the last iteration.")
-    maps: list[str] = Field(default_factory=lambda: ["bugtrap", "cluttered"],
-                            description="Maps `navigate` runs on the last iteration.")
+        default_factory=lambda: [DISH], description="Internal models fitted at iteration 1 (DISH, and the ablation's baselines).")
+    later_models: list[Annotated[str, MODELS.validator()]] = Field(
+        default_factory=lambda: [DISH], description="Internal models fitted at iterations l >= 2 (DISH+ alone unless the "
+        "baselines are asked for too).")
+    evaluate: bool = Field(True, description="Run `evaluate` once, at the last iteration, over every iteration's models.")
+    paths: list[str] = Field(default_factory=list, description="Paths `follow` runs on the last iteration (files, or bare names in configs/paths/).")
+    navigate: list[NavigateSpec] = Field(
+        default_factory=lambda: [NavigateSpec(map="bugtrap"), NavigateSpec(map="cluttered")],
+        description="Navigations run at every iteration, each with every model of `navigate_models` fitted at it.")
+    navigate_models: list[Annotated[str, MODELS.validator()]] = Field(
+        default_factory=lambda: [DISH], description="Internal models that navigate (those an iteration fits).")
+
+    def fitted(self, iteration: int) -> list[str]:
+        """The internal models fitted at `iteration`."""
+        return self.models if iteration == 1 else self.later_models
 
 
 class RunConfig(StrictModel):
@@ -73,7 +105,25 @@ class RunConfig(StrictModel):
     fit_latent: FitLatentConfig = Field(default_factory=FitLatentConfig, description="Internal-model fitting.")
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig, description="Trajectory-following evaluation.")
     navigate: NavigateConfig = Field(default_factory=NavigateConfig, description="Navigation with the planner.")
+    follow: FollowConfig = Field(default_factory=FollowConfig, description="Trajectory following of a user's path (`dishctl follow`).")
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig, description="What `pipeline` runs.")
+    later_iterations: dict[str, Any] = Field(
+        default_factory=dict, description="Settings laid over the rest of the config at every iteration l >= 2, in "
+        "the same sections and fields (e.g. {imitate: {total_samples: 1000000}}): DISH+ refines iteration 1's policy "
+        "and model from a warm start, so it trains shorter than iteration 1 trains from DeepMimic's walk.")
+
+    @model_validator(mode="after")
+    def _later_iterations_valid(self) -> "RunConfig":
+        if self.later_iterations:
+            self.at_iteration(2)  # a bad key or value there is one ConfigError now, not at iteration 2
+        return self
+
+    def at_iteration(self, iteration: int) -> "RunConfig":
+        """The config a stage of `iteration` runs under: `later_iterations` laid over it from l = 2."""
+        if iteration < 2 or not self.later_iterations:
+            return self
+        data = _deep_merge(self.model_dump(mode="json", exclude={"later_iterations"}), self.later_iterations)
+        return build_model(RunConfig, data, f"later_iterations (iteration {iteration})")
 
     def torch_device(self) -> str:
         """The resolved torch device ('auto' -> cuda when present)."""

@@ -51,6 +51,23 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def read_profile(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A profile's YAML with its `extends: <file>` (relative to it) laid underneath, recursively: a
+    small profile states only what it changes (configs/paper.yaml extends configs/humanoid.yaml)."""
+    from dishctl._base import _deep_merge
+
+    p = Path(path).resolve()
+    if p in _seen:
+        raise ConfigError(f"{path}: 'extends' forms a cycle ({' -> '.join(str(s) for s in (*_seen, p))})")
+    data = read_yaml(path)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: 'extends' must name one YAML file, got {base!r}")
+    return _deep_merge(read_profile(p.parent / base, (*_seen, p)), data)
+
+
 def parse_override(item: str) -> tuple[list[str], Any]:
     """`a.b.c=value` -> (['a','b','c'], value parsed as YAML scalar/list)."""
     if "=" not in item:
@@ -116,7 +133,7 @@ def build_model(model: type[M], data: dict[str, Any], source: str) -> M:
 
 def load_config(model: type[M], path: str | Path | None, overrides: list[str] | None = None) -> M:
     """Load `model` from YAML file `path` (None: all defaults), then apply overrides."""
-    data = read_yaml(path) if path is not None else {}
+    data = read_profile(path) if path is not None else {}
     source = str(path) if path is not None else "defaults"
     if overrides:
         data = apply_overrides(data, overrides)
@@ -139,20 +156,6 @@ def override(model: M, updates: dict[str, Any], source: str = "") -> M:
             node = node[k]
         node[last] = value.model_dump() if isinstance(value, BaseModel) else value
     return build_model(type(model), data, source or type(model).__name__)
-
-
-def drop_at_defaults(dump: dict[str, Any], obj: Any, fields: dict[str, Any]) -> dict[str, Any]:
-    """`dump` (obj's model_dump) without each field of `fields` (dotted path -> value) that obj holds
-    at that value: a setting added after artifacts were made is hashed only when set off the value
-    they behaved as, so adding it leaves their identity (config hash) as it was."""
-    for path, default in fields.items():
-        *parents, leaf = path.split(".")
-        node, o = dump, obj
-        for name in parents:
-            node, o = node[name], getattr(o, name)
-        if getattr(o, leaf) == default:
-            node.pop(leaf, None)
-    return dump
 
 
 def canonical_json(obj: Any) -> str:

@@ -342,8 +342,10 @@ class Report:
             eps = m.get("episodes", [])
             ttg = [e["time_to_goal"] for e in eps if e.get("success") and e.get("time_to_goal") is not None]
             it = a.manifest.get("iteration", 1)
-            goal = cfg.get("goal_distance", "euclidean")
-            goal = f"geodesic, margin {_f(cfg.get('route_margin', 0.0), 2)} m" if goal == "geodesic" else "euclidean (paper)"
+            gd = cfg.get("goal_distance", {})
+            gd = gd if isinstance(gd, dict) else {"kind": gd, "route_margin": cfg.get("route_margin", 0.0)}
+            goal = (f"geodesic, margin {_f(gd.get('route_margin', 0.0), 2)} m" if gd.get("kind") == "geodesic"
+                    else "euclidean (paper)")
             if float(cfg.get("lead_in_s", 0.0) or 0.0) > 0:
                 goal += f"; running start {_f(cfg['lead_in_s'], 1)} s"
             rows.append([m.get("map", cfg.get("map")), cfg.get("planner_kind", "?"), model_label(cfg.get("model", "?"), it), goal,

@@ -38,9 +38,11 @@ import math
 import os
 import shlex
 import shutil
+import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, List
@@ -54,6 +56,7 @@ from dishctl.errors import ArtifactError, DataError, DishError, SchemaError, UpT
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1
 _PARTIAL = ".partial-"
+_RESOURCES = ".resources.json"  # an unfinished artifact's wall / CPU seconds so far (resumed calls add up)
 _REPLACED = ".replaced"   # <run>/iter-<l>/.replaced/<name>-<UTC stamp>/: replaced artifacts, kept until gc
 _LOCKS = ".locks"         # <root>/.locks/<run>+iter-<l>+<name>.lock: flock held by the one writer of an artifact
 FROZEN = "FROZEN"         # <run>/FROZEN: the run's finished artifacts are never replaced without --force
@@ -270,6 +273,14 @@ def git_commit() -> str | None:
         return None
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have ended."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
@@ -304,6 +315,7 @@ class StageWriter:
         self.metrics: dict[str, Any] = {}
         self.extra: dict[str, Any] = {}
         self.started = _now()
+        self._t0 = (time.perf_counter(), _cpu_seconds())
         self.artifact: Artifact | None = None
         self._lock_fd: int | None = None
         self._replacing: str | None = None  # why the finished artifact is replaced
@@ -363,8 +375,22 @@ class StageWriter:
         try:
             if exc_type is None:
                 self._commit()
+            elif self.dir.is_dir():
+                (self.dir / _RESOURCES).write_text(json.dumps(self._resources()))
         finally:
             self._unlock()
+
+    def _resources(self) -> dict[str, float]:
+        """Wall and CPU seconds (this process and its finished children) of this call, plus those of
+        the interrupted calls the partial folder was resumed from."""
+        wall, cpu = time.perf_counter() - self._t0[0], _cpu_seconds() - self._t0[1]
+        try:
+            before = json.loads((self.dir / _RESOURCES).read_text())
+            wall, cpu = wall + float(before["wall_s"]), cpu + float(before["cpu_s"])
+            calls = int(before.get("calls", 1)) + 1
+        except (OSError, ValueError, KeyError, TypeError):
+            calls = 1
+        return {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "calls": calls}
 
     def _commit(self) -> None:
         try:
@@ -376,7 +402,7 @@ class StageWriter:
             raise DataError(f"refused to finish artifact {self.key.id}: {exc}; {kept}") from None
         files = {}
         for p in sorted(self.dir.rglob("*")):
-            if p.is_file() and p.name not in (MANIFEST, ".config_hash", MANIFEST + ".tmp"):
+            if p.is_file() and p.name not in (MANIFEST, ".config_hash", MANIFEST + ".tmp", _RESOURCES):
                 rel = p.relative_to(self.dir).as_posix()
                 files[rel] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
         aside = None
@@ -401,10 +427,12 @@ class StageWriter:
             "command": invocation(),
             "started": self.started,
             "finished": _now(),
+            "resources": self._resources(),
             "metrics": _to_jsonable(self.metrics),
             **({"extra": _to_jsonable(self.extra)} if self.extra else {}),
         }
         (self.dir / ".config_hash").unlink(missing_ok=True)
+        (self.dir / _RESOURCES).unlink(missing_ok=True)
         tmp = self.dir / (MANIFEST + ".tmp")
         with open(tmp, "w") as f:
             f.write(json.dumps(manifest, indent=2, sort_keys=True))
@@ -456,13 +484,30 @@ class ArtifactStore:
     # ------------------------------------------------------------------ locking, freezing
     def _lock(self, key: ArtifactKey) -> int:
         """Take the exclusive flock of `key`'s writer; `ArtifactError` naming the holder if busy."""
+        return self._flock(f"{key.run}+iter-{key.iteration}+{key.name}.lock", f"artifact {key.id}",
+                           f"artifact {key.id} is being written by another dishctl process")
+
+    @contextmanager
+    def run_lock(self, run: str) -> Iterator[None]:
+        """Hold the run-level lock of `run` for the block (`pipeline`, `artifacts import`): a second
+        holder refuses with one line naming the first (pid, host, since), or waits up to `lock_wait_s`.
+        Independent of the artifact locks, which the stages inside the block take as usual."""
+        fd = self._flock(f"{run}.run.lock", f"run {run}", f"run {run!r} is in use by another dishctl process")
+        try:
+            yield
+        finally:
+            os.close(fd)
+
+    def _flock(self, filename: str, what: str, busy: str) -> int:
+        """Open `<root>/.locks/<filename>` and take its exclusive flock; the holder's pid, host and
+        start time are written into it for the next comer's message."""
         # one folder of lock files at the root, so a run's own folder (a shipped, frozen one) stays untouched
         d = self.root / _LOCKS
         try:
             d.mkdir(parents=True, exist_ok=True)
-            fd = os.open(d / f"{key.run}+iter-{key.iteration}+{key.name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(d / filename, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
-            raise ArtifactError(f"artifact {key.id}: cannot create its folder or lock "
+            raise ArtifactError(f"{what}: cannot create its folder or lock "
                                 f"({exc.strerror or type(exc).__name__}: {exc.filename})") from None
         deadline = time.monotonic() + self.lock_wait_s
         while True:
@@ -483,13 +528,10 @@ class ArtifactStore:
                     holder = holder or "unknown"
                     os.close(fd)
                     waited = f" (waited {self.lock_wait_s:.0f} s)" if self.lock_wait_s > 0 else ""
-                    raise ArtifactError(
-                        f"artifact {key.id} is being written by another dishctl process ({holder}){waited}; "
-                        "wait for it to finish, then rerun"
-                    ) from None
+                    raise ArtifactError(f"{busy} ({holder}){waited}; wait for it to finish, then rerun") from None
                 time.sleep(0.2)
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid {os.getpid()}, since {_now()}".encode(), 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}, since {_now()}".encode(), 0)
         return fd
 
     def is_frozen(self, run: str) -> bool:

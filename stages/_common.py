@@ -10,7 +10,7 @@ it to become a CLI command and a step of `dishctl pipeline` (DVC's `dvc.yaml` st
         prepare=_prepare,        # Ctx -> Prepared(identity config, inputs in manifest order)
         body=_body,              # (Ctx, StageWriter) -> summary lines; writes the payload
         options=(Option("model", "--model", "dish", help=...),),
-        pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.models],
+        pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.fitted(l)],
     )
 
 `run_stage` does the rest in one order for every stage: resolve the declared inputs (a missing one
@@ -28,7 +28,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
-from dishctl.config import RunConfig
+from dishctl._base import identity_dump
+from dishctl.config import CONFIG_SCHEMA_VERSION, RunConfig
 from dishctl.errors import ArtifactError, NotBuiltError, UpToDateError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter, register_make_command
 
@@ -144,7 +145,7 @@ class StageResult:
 
 def _default_prepare(ctx: Ctx) -> Prepared:
     name = ctx.stage.section
-    config = {name: getattr(ctx.cfg, name).model_dump(mode="json")} if name else {}
+    config = {name: identity_dump(getattr(ctx.cfg, name))} if name else {}
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 
@@ -232,6 +233,7 @@ def resolve(store: ArtifactStore, need: Need) -> Artifact | None:
 def make_ctx(stage: Stage, cfg: RunConfig, store: ArtifactStore, iteration: int, opts: Opts, *,
              force: bool = False, progress: ProgressFn = no_progress) -> Ctx:
     opts = stage.opts(opts)
+    cfg = cfg.at_iteration(iteration)
     seed, device = stage_resources(cfg, stage.seed_name(opts) if stage.seed_name else None, iteration)
     return Ctx(stage, cfg, store, iteration, opts, seed, device, force=force, progress=progress,
                needs=stage.inputs(cfg, iteration, opts))
@@ -240,7 +242,9 @@ def make_ctx(stage: Stage, cfg: RunConfig, store: ArtifactStore, iteration: int,
 def prepare(ctx: Ctx) -> Prepared:
     """Resolve the declared inputs and let the stage build its identity (nothing is simulated)."""
     ctx.found = {n.role: resolve(ctx.store, n) for n in ctx.needs}
-    return ctx.stage.prepare(ctx)
+    prep = ctx.stage.prepare(ctx)
+    prep.config = {"config_schema": CONFIG_SCHEMA_VERSION, **prep.config}
+    return prep
 
 
 def status(ctx: Ctx, prep: Prepared) -> tuple[Artifact | None, str | None]:
@@ -324,14 +328,6 @@ def get_stage(name: str) -> Stage:
     return stages[name]
 
 
-#: env settings added after the shipped artifacts were made: hashed only when set off these values
-#: (the behaviour before they existed), so every shipped artifact keeps its identity
-ENV_HASHED_WHEN_SET: dict[str, Any] = {"sync_every_cycles": 1, "root_motion_steps": 3}
-
-
 def env_identity(cfg: RunConfig) -> dict[str, Any]:
-    """The env config as it enters an artifact's config hash (`ENV_HASHED_WHEN_SET` dropped at their
-    defaults)."""
-    from dishctl.configio import drop_at_defaults
-
-    return drop_at_defaults(cfg.env.model_dump(mode="json"), cfg.env, ENV_HASHED_WHEN_SET)
+    """The env config as it enters an artifact's config hash: the whole resolved section."""
+    return identity_dump(cfg.env)

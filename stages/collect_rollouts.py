@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from dishctl._base import identity_dump
 from dishctl.config import RunConfig
 from dishctl.configio import override
 from dishctl.errors import DataError
@@ -27,7 +28,7 @@ def _prepare(ctx: Ctx) -> Prepared:
     ctx.state["collect"] = cc
     inputs = [a for a in ctx.found.values() if a is not None]
     policy = ctx.opts["policy"]
-    return Prepared({"collect": cc.model_dump(mode="json"), "env": env_identity(ctx.cfg),
+    return Prepared({"collect": identity_dump(cc), "env": env_identity(ctx.cfg),
                      "policy": policy if not inputs else "imitate"}, inputs)
 
 

@@ -14,8 +14,9 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from dishctl._base import identity_dump
 from dishctl.config import RunConfig
-from dishctl.configio import drop_at_defaults, override
+from dishctl.configio import override
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
@@ -44,8 +45,6 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
     return needs
 
 
-#: planner settings added after the shipped evaluations: hashed only when set off these values
-EVALUATE_HASHED_WHEN_SET = {"planner.select": "mean", "planner.mode_radius": 0.5}
 
 
 def _prepare(ctx: Ctx) -> Prepared:
@@ -77,7 +76,7 @@ def _prepare(ctx: Ctx) -> Prepared:
         raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
                             f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
     ctx.state.update(evaluate=ec, models=models, policies=policies, skipped=skipped)
-    return Prepared({"evaluate": drop_at_defaults(ec.model_dump(mode="json"), ec, EVALUATE_HASHED_WHEN_SET),
+    return Prepared({"evaluate": identity_dump(ec),
                      "env": env_identity(cfg),
                      "policy": policy, "iterations": its}, inputs)
 

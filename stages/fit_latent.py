@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from dishctl._base import identity_dump
 from dishctl.config import RunConfig
-from dishctl.configio import drop_at_defaults, override
+from dishctl.configio import override
 from dishctl.registry import DISH, MODELS
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, no_progress, run_stage, tensorboard_scalars
@@ -52,27 +53,10 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
     return needs
 
 
-# Fields added after the shipped reference fits were made, with the defaults those fits behaved as:
-# hashed only when set otherwise, so the shipped artifacts stay up to date under their commands.
-_HASHED_WHEN_SET = {"open_loop_history": None, "open_loop_every": None, "select_on": "objective",
-                    "early_stop_on": "select", "apiae.likelihood_weight": 1.0, "apiae.command_scale": 1.0,
-                    "apiae.root_motion_weight": 1.0,
-                    "warm_start_features": False, "path_loss_weight": None, "path_horizon_s": 5.0,
-                    "path_start_every_s": 0.5, "path_starts": 256, "early_stop_min_delta_abs": None}
-
-
-def _hashed_config(fc: Any) -> dict[str, Any]:
-    """The fit's config as hashed: without the wall-time guard and the execution choice, and without
-    each `_HASHED_WHEN_SET` field (dotted path) left at the value the shipped fits behaved as.
-    `epochs` stays: it is part of the identity (the cosine schedule's length)."""
-    return drop_at_defaults(fc.model_dump(mode="json", exclude={"max_seconds", "shard_workers"}), fc,
-                            _HASHED_WHEN_SET)
-
-
 def _prepare(ctx: Ctx) -> Prepared:
     fc = override(ctx.cfg.fit_latent, {"model": _model(ctx.opts), "seed": ctx.seed, "device": ctx.device}, "fit_latent")
     ctx.state["fit"] = fc
-    config: dict[str, Any] = {"fit_latent": _hashed_config(fc),
+    config: dict[str, Any] = {"fit_latent": identity_dump(fc),
               "held_out_split": "by episode, seed of 'fit-latent-split' (the same for every model kind)"}
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
@@ -95,7 +79,7 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     init = load_model(prev.file(MODEL_FILE), expect_kind=model) if prev is not None else None
     held_eps = sorted(set(held.episode.tolist()))
     episodes = read_episodes(roll.file(ROLLOUTS_FILE), held_eps)
-    path_loss = fc.path_loss_weight is not None
+    path_loss = fc.path_loss is not None
     train_eps = read_episodes(roll.file(ROLLOUTS_FILE), sorted(set(train.episode.tolist()))) if path_loss else None
     with tensorboard_scalars(w, ctx.progress, "epoch", TB_GROUPS, strip_prefix=True) as scalars:
         res = fit(train, held, fc, progress=ctx.progress, checkpoint=w.dir / "train_state.pt", model=init,
@@ -142,8 +126,9 @@ def _summary(m: dict[str, Any], fc: Any, model_path: Any) -> list[Any]:
         lines.append(f"held-out ELBO {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R}"
                      f"{_first_pass(m, fc.apiae.R)}{_at_r4(m)}{_tempered(fc)}")
     if "held_path_mse" in m:
-        lines.append(f"objective: -ELBO + {fc.path_loss_weight:g} x path MSE; held-out path MSE {m['held_path_mse']:.4f} m^2, "
-                     f"RMS at {fc.path_horizon_s:g} s {m['held_path_rms_end']:.3f} m")
+        pl = fc.path_loss
+        lines.append(f"objective: -ELBO + {pl.weight:g} x path MSE; held-out path MSE {m['held_path_mse']:.4f} m^2, "
+                     f"RMS at {pl.horizon_s:g} s {m['held_path_rms_end']:.3f} m")
     errs = [f"{h}: {m[f'root_err_{h}']:.3f} m (floor {m[f'floor_root_err_{h}']:.3f})" for h in ("1s", "5s")
             if f"root_err_{h}" in m]
     if errs:
@@ -166,7 +151,7 @@ STAGE = Stage(
                "iteration l-1's model at l >= 2 with fit_latent.warm_start, else a fresh initialisation); "
                "its weights and feature normalisation are the start, the config's objective is what is fitted."),
     ),
-    pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.models],
+    pipeline=lambda cfg, L: [(l, {"model": m}) for l in range(1, L + 1) for m in cfg.pipeline.fitted(l)],
 )
 
 
@@ -212,11 +197,12 @@ def _model_card(aid: str, roll: Artifact, ws: Any, fc: Any, res: Any, m: dict[st
     if "held_elbo" in m:
         lines.append(f"- held-out ELBO: {m['held_elbo']:.2f} nats/window at R = {fc.apiae.R}"
                      f"{_first_pass(m, fc.apiae.R, ', the first pass')}{_at_r4(m)}{_tempered(fc)}")
-    if fc.path_loss_weight is not None:
-        lines.append(f"- objective: minus the ELBO plus {fc.path_loss_weight:g} nats per m^2 of the open-loop path MSE "
-                     f"over {fc.path_horizon_s:g} s ({fc.path_starts} training starts per step, every "
-                     f"{fc.path_start_every_s:g} s of the episodes; `dishctl.latent.pathloss`), not the paper's ELBO "
-                     f"alone; held-out path MSE {m['held_path_mse']:.4f} m^2, RMS error at {fc.path_horizon_s:g} s "
+    pl = fc.path_loss
+    if pl is not None:
+        lines.append(f"- objective 'elbo+path': minus the ELBO plus {pl.weight:g} nats per m^2 of the open-loop path MSE "
+                     f"over {pl.horizon_s:g} s ({pl.starts} training starts per step, every "
+                     f"{pl.start_every_s:g} s of the episodes; `dishctl.latent.pathloss`), not the paper's ELBO "
+                     f"alone; held-out path MSE {m['held_path_mse']:.4f} m^2, RMS error at {pl.horizon_s:g} s "
                      f"{m['held_path_rms_end']:.3f} m (the loss's deterministic inference)")
     for h in ("1s", "5s"):
         if f"root_err_{h}" in m:

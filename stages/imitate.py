@@ -14,8 +14,9 @@ import math
 import shutil
 from typing import Any
 
+from dishctl._base import identity_dump
 from dishctl.config import RunConfig
-from dishctl.configio import drop_at_defaults, override
+from dishctl.configio import override
 from dishctl.registry import is_deepmimic
 from dishctl.rl.config import ImitateConfig
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
@@ -71,17 +72,14 @@ def _imitate_config(ctx: Ctx) -> ImitateConfig:
     }, "imitate")
 
 
-#: command-planner settings added after the shipped iteration-2 policy: hashed only when set off
-#: these values (the behaviour before they existed), so that policy keeps its identity
-COMMAND_PLANNER_HASHED_WHEN_SET = {"planner.select": "mean", "planner.mode_radius": 0.5, "mixed_env_share": 0.5}
 
 
 def _prepare(ctx: Ctx) -> Prepared:
     ic = _imitate_config(ctx)
     ctx.state["imitate"] = ic
     init = _init(ctx.cfg, ctx.iteration, ctx.opts)
-    # total_samples and max_wall_s are left out of the identity: asking for more continues the same run
-    config: dict[str, Any] = {"imitate": ic.model_dump(mode="json", exclude={"total_samples", "max_wall_s"}),
+    # total_samples and max_wall_s are EXECUTION fields: asking for more continues the same run
+    config: dict[str, Any] = {"imitate": identity_dump(ic),
                               "env": env_identity(ctx.cfg), "init": init}
     m_art = ctx.found.get("planner_model")
     if m_art is not None:
@@ -91,7 +89,7 @@ def _prepare(ctx: Ctx) -> Prepared:
         # a wrong or corrupt model, or one reading other features than the env gives, fails here, not in a worker
         check_model_features(ctx.cfg, load_internal_model(m_art, cp.model, "cpu"), m_art.id)
         ctx.state["planner"] = CommandPlannerSpec.from_file(model_file(m_art), cp, source=m_art.id)
-        config["command_planner"] = drop_at_defaults(cp.model_dump(mode="json"), cp, COMMAND_PLANNER_HASHED_WHEN_SET)
+        config["command_planner"] = identity_dump(cp)
     return Prepared(config, [a for a in ctx.found.values() if a is not None])
 
 

@@ -12,9 +12,11 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from dishctl._base import identity_dump
 from dishctl.config import RunConfig
-from dishctl.configio import drop_at_defaults, override
-from dishctl.planning.config import NavigateConfig
+from dishctl.configio import override
+from dishctl.errors import ConfigError
+from dishctl.planning.config import GOAL_DISTANCES, NavigateConfig
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
@@ -23,8 +25,13 @@ from stages._inputs import check_model_features, load_internal_model, make_env, 
 
 def _navigate_config(cfg: RunConfig, opts: Opts, seed: int | None = None, device: str | None = None) -> NavigateConfig:
     """`navigate` with the command's --map, --model, --planner, --video (and the stage's seed and device)."""
-    planner = opts["planner"]
-    return override(cfg.navigate, {
+    planner, goal = opts["planner"], opts.get("goal")
+    nc = cfg.navigate
+    if goal and goal not in GOAL_DISTANCES:
+        raise ConfigError(f"--goal {goal!r}: not a goal distance; known: {', '.join(GOAL_DISTANCES)}")
+    if goal and goal != nc.goal_distance.kind:  # another registered kind, at its own defaults
+        nc = nc.model_copy(update={"goal_distance": GOAL_DISTANCES[goal]()})
+    return override(nc, {
         "map": opts["map_name"], "model": opts["model"], "seed": seed, "video": True if opts["video"] else None,
         "planner_kind": PLANNERS.canonical(planner) if planner else None, "planner.device": device,
     }, "navigate")
@@ -35,7 +42,7 @@ def _key(cfg: RunConfig, iteration: int, opts: Opts) -> ArtifactKey:
 
     nc = _navigate_config(cfg, opts)
     # the paper's reward keeps the plain name; the geodesic goal distance (an option) is its own artifact beside it
-    reward = "" if nc.goal_distance == "euclidean" else f"-{nc.goal_distance}"
+    reward = "" if nc.goal_distance.kind == "euclidean" else f"-{nc.goal_distance.kind}"
     return ArtifactKey(cfg.run, iteration, "navigate", variant=f"{load_map(nc.map).name}-{nc.planner_kind}-{nc.model}{reward}")
 
 
@@ -49,8 +56,6 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
         Need("model", ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), "fit-latent")]
 
 
-#: settings added after the shipped navigation artifacts: hashed only when set off these values
-NAVIGATE_HASHED_WHEN_SET = {"lead_in_s": 0.0, "goal_distance": "euclidean", "route_margin": 0.0}
 
 
 def _prepare(ctx: Ctx) -> Prepared:
@@ -65,7 +70,7 @@ def _prepare(ctx: Ctx) -> Prepared:
                      model=check_model_features(ctx.cfg, load_internal_model(m_art, nc.model, ctx.device), m_art.id))
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
-    return Prepared({"navigate": {**drop_at_defaults(nc.model_dump(mode="json"), nc, NAVIGATE_HASHED_WHEN_SET), "map": spec.name}, "map": spec.model_dump(mode="json"),
+    return Prepared({"navigate": {**identity_dump(nc), "map": spec.name}, "map": spec.model_dump(mode="json"),
                      "env": env_identity(ctx.cfg), "policy": ctx.opts["policy"]},
                     ([p_art] if p_art is not None else []) + [m_art])
 
@@ -106,6 +111,14 @@ def _copy_video(res: StageResult, video: str | Path | None) -> StageResult:
     return res
 
 
+def _pipeline_steps(cfg: RunConfig, L: int) -> list[tuple[int, Opts]]:
+    """Every `pipeline.navigate` entry at every iteration, with each navigating model that iteration fits."""
+    pc = cfg.pipeline
+    return [(l, {"map_name": n.map, "planner": p, "model": m, "goal": g})
+            for l in range(1, L + 1) for n in pc.navigate
+            for m in pc.fitted(l) if m in pc.navigate_models for p in n.planners for g in n.goals]
+
+
 STAGE = Stage(
     name="navigate", section="navigate",
     variant_option=("--map", "bugtrap"),
@@ -115,10 +128,12 @@ STAGE = Stage(
         Option("map_name", "--map", "bugtrap", "Map YAML; bare names resolve against configs/maps/."),
         Option("planner", "--planner", PARTICLE, "Planner: " + PLANNERS.help() + "."),
         Option("model", "--model", DISH, "Internal model to plan with: " + MODELS.choices() + "."),
+        Option("goal", "--goal", None, "Goal distance of the reward: " + ", ".join(GOAL_DISTANCES)
+               + " (default: the profile's navigate.goal_distance; another kind at its own defaults)."),
         Option("video", "--video", None, "Also render an mp4 with pybullet's camera.", Path),
         Option("policy", "--policy", help="Policy: an imitate artifact id or deepmimic:<name> (default: this iteration's)."),
     ),
-    pipeline=lambda cfg, L: [(L, {"map_name": m}) for m in cfg.pipeline.maps],
+    pipeline=lambda cfg, L: _pipeline_steps(cfg, L),
 )
 
 

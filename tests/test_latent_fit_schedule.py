@@ -153,12 +153,6 @@ def test_an_absolute_tolerance_keeps_a_fit_far_from_convergence_going():
     assert not _improves(448.0, 450.0, 0.03, 3.0)  # 2 nats: neither
     assert not _improves(-101.0, -100.0, 0.03, 3.0) and _improves(-104.0, -100.0, 0.03, 3.0)  # 3% of 100 = 3
     assert not _improves(float("nan"), 450.0, 0.03, 3.0)
-    # the hashed config of a fit that leaves it unset is unchanged (the shipped fits stay current)
-    from stages.fit_latent import _hashed_config
-
-    plain = _hashed_config(_cfg())
-    assert "early_stop_min_delta_abs" not in plain
-    assert _hashed_config(_cfg(early_stop_min_delta_abs=3.0))["early_stop_min_delta_abs"] == 3.0
 
 
 def test_a_fit_at_fewer_passes_also_reports_its_held_out_elbo_at_the_papers_r(data):

@@ -16,7 +16,7 @@ import torch
 
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
-from dishctl.latent.config import APIAEConfig, FitLatentConfig
+from dishctl.latent.config import APIAEConfig, ElboPathObjective, FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.pathloss import det_state, held_path_metrics, path_mse, path_starts, rollout_positions
 from dishctl.latent.shards import ProcessShardedStep, ShardedStep
@@ -115,8 +115,10 @@ def data():
 
 def _cfg(**kw):
     base = dict(model="dish", apiae=APIAEConfig(K=6, L=8, R=2), epochs=12, batch_size=16, eval_every=6,
-                eval_windows=64, lr=1e-2, num_threads=1, seed=0, early_stop_patience=None, path_horizon_s=2.0,
-                path_starts=32)
+                eval_windows=64, lr=1e-2, num_threads=1, seed=0, early_stop_patience=None)
+    weight = kw.pop("path_loss_weight", None)
+    if weight is not None:
+        kw["objective"] = ElboPathObjective(weight=weight, horizon_s=2.0, starts=32)
     base.update(kw)
     return FitLatentConfig(**base)
 
@@ -151,9 +153,9 @@ def test_an_interrupted_fit_with_the_path_loss_resumes_on_the_same_curve(data, t
 
 def test_the_path_loss_is_for_dish_only_and_needs_long_enough_episodes(data):
     with pytest.raises(ValueError, match="DISH model only"):
-        FitLatentConfig(model="shs", path_loss_weight=10.0)
+        FitLatentConfig(model="shs", objective={"kind": "elbo+path", "weight": 10.0})
     with pytest.raises(ValueError):
-        FitLatentConfig(path_loss_weight=0.0)
+        FitLatentConfig(objective={"kind": "elbo+path", "weight": 0.0})
     train, held = data
     short = episode_sequences(SYSTEM, n=2, T=20)
     with pytest.raises(DataError, match="no training episode is long enough"):

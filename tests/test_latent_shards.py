@@ -156,11 +156,9 @@ def test_a_fit_in_processes_matches_the_fit_in_threads(tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
 
 
-def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
-    """shard_workers is an execution choice (not hashed); apiae.likelihood_weight / command_scale and
-    the path loss's settings are hashed only when set off their defaults, so a shipped fit of the paper's
-    ELBO alone (run refconv) keeps its identity, and the shipped path-loss fits (the reference's own, and
-    pl3k's) stay up to date under the commands their manifests record."""
+def test_the_fit_identity_is_its_whole_section_but_execution_fields():
+    """shard_workers and max_seconds are EXECUTION fields (not hashed); every other field is, at its
+    default too, and so is the config schema version."""
     from pathlib import Path
 
     from dishctl.config import load_run_config
@@ -168,35 +166,23 @@ def test_the_shipped_fits_stay_up_to_date_and_new_settings_hash_only_when_set():
     from dishctl.store import ArtifactStore
     from stages import fit_latent
     from stages._common import make_ctx
-    from tests._shipped import recorded_command
 
     repo = Path(__file__).resolve().parent.parent
-    store = ArtifactStore(repo / "artifacts")
 
-    def recorded(aid):
-        m = store.get(aid, check=False).manifest
-        return m, recorded_command(m)[0]
-
-    def hashed(run, iteration, sets):
-        cfg = load_run_config(repo / "configs" / "humanoid.yaml", [f"run={run}", *sets])
-        ctx = make_ctx(fit_latent.STAGE, cfg, store, iteration, {"model": "dish", "rollouts": None, "init": None})
+    def prepared(sets):
+        cfg = load_run_config(repo / "configs" / "humanoid.yaml", ["run=identity", *sets])
+        ctx = make_ctx(fit_latent.STAGE, cfg, ArtifactStore(repo / "artifacts"), 1,
+                       {"model": "dish", "rollouts": None, "init": None})
         ctx.found = {}
-        return config_hash(fit_latent._prepare(ctx).config)
+        return fit_latent._prepare(ctx).config
 
-    elbo, base = recorded("refconv/iter-1/fit-latent-dish")
-    assert not any(x.startswith("fit_latent.path_loss_weight=") for x in base)
-    h = elbo["config_hash"]
-    assert hashed("refconv", 1, base) == hashed("refconv", 1, [*base, "fit_latent.shard_workers=threads"]) == h
-    assert hashed("refconv", 1, [*base, "fit_latent.apiae.likelihood_weight=1.0", "fit_latent.apiae.command_scale=1.0"]) == h
-    assert hashed("refconv", 1, [*base, "fit_latent.apiae.likelihood_weight=0.1"]) != h
-    assert hashed("refconv", 1, [*base, "fit_latent.apiae.command_scale=2.0"]) != h
-    assert hashed("refconv", 1, [*base, "fit_latent.path_horizon_s=5.0", "fit_latent.path_starts=256",
-                                 "fit_latent.path_start_every_s=0.5"]) == h
-    assert hashed("refconv", 1, [*base, "fit_latent.path_loss_weight=3000"]) != h
-    for run, iteration in (("reference", 1), ("reference", 2), ("pl3k", 2)):
-        m, sets = recorded(f"{run}/iter-{iteration}/fit-latent-dish")
-        assert any(x.startswith("fit_latent.path_loss_weight=") for x in sets)
-        assert hashed(run, iteration, sets) == m["config_hash"]
+    base = prepared([])
+    h = config_hash(base)
+    assert "max_seconds" not in base["fit_latent"] and "shard_workers" not in base["fit_latent"]
+    assert "epochs" in base["fit_latent"] and base["fit_latent"]["objective"]["kind"] == "elbo+path"
+    assert config_hash(prepared(["fit_latent.shard_workers=threads", "fit_latent.max_seconds=5"])) == h
+    assert config_hash(prepared(["fit_latent.apiae.likelihood_weight=0.1"])) != h
+    assert config_hash(prepared(["fit_latent.lr=0.002"])) != h
 
 
 def _make_in_daemon(q):

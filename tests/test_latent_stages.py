@@ -100,30 +100,14 @@ def test_fit_latent_writes_tensorboard_scalars_per_epoch(run_cfg):
     assert [e.step for e in acc.Scalars("held/elbo")] == [1, 2]  # one point per epoch, as in curve.csv
 
 
-def test_fit_latent_warm_start_crosses_to_the_step_features_only_when_asked(run_cfg):
-    import numpy as np
-
+def test_fit_latent_refuses_a_warm_start_from_another_feature_set(run_cfg):
     import stages.collect_rollouts as collect_stage
     import stages.fit_latent as fit_stage
     from dishctl.errors import DataError
 
     cfg, store = run_cfg
     step = cfg.model_copy(update={"collect": cfg.collect.model_copy(update={"feature_set": "vel90_step"})})
-    roll = collect_stage.run(step, store, iteration=3, policy="deepmimic:humanoid3d_walk").artifact
+    collect_stage.run(step, store, iteration=3, policy="deepmimic:humanoid3d_walk")
     prev = store.get("t/iter-1/fit-latent-dish")
-    with pytest.raises(DataError, match="warm_start_features=true"):
+    with pytest.raises(DataError, match="feature set 'vel90_step'"):
         fit_stage.run(step, store, iteration=3, model="dish", init=prev.id)
-    cross = step.model_copy(update={"fit_latent": step.fit_latent.model_copy(update={"warm_start_features": True})})
-    res = fit_stage.run(cross, store, iteration=3, model="dish", init=prev.id).artifact
-    assert res.manifest["inputs"][0]["id"] == roll.id and res.metrics["warm_start"] == prev.id
-    # integrating the recorded step-mean root motion gives back the recorded path (the vel90 floor does not)
-    assert res.metrics["floor_root_err_1s"] < 1e-4 < prev.metrics["floor_root_err_1s"]
-    model = load_model(res.file("model.pt"), expect_kind="dish")
-    old = load_model(prev.file("model.pt"), expect_kind="dish")
-    assert model.meta.feature_set == "vel90_step" and model.meta.step_motion
-    # the normalisation is the new data's (the warm start's was its own data's)
-    import h5py
-
-    with h5py.File(roll.file("rollouts.h5"), "r") as f:
-        x_std = f["norm/x_std"][:]
-    assert np.allclose(model.x_std.numpy(), x_std) and not np.allclose(old.x_std.numpy(), x_std)

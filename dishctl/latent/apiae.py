@@ -250,7 +250,7 @@ class DishModel(InternalModel):
     def loss(self, batch: Any, generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
         """Minus the APIAE ELBO (nats per window), averaged over the batch; plus `batch.path_weight`
         times the open-loop path MSE of `batch.path` when the batch carries path-loss starts
-        (`fit_latent.path_loss_weight`, `dishctl.latent.pathloss`)."""
+        (fit_latent.objective 'elbo+path', `dishctl.latent.pathloss`)."""
         res = self.elbo_normalised(batch.xn, batch.h, generator)
         loss = -res.elbo.mean()
         elbo = -loss.item()

@@ -6,11 +6,11 @@ authors' public APIAE code (update rate 0.1, Adam 1e-3, resampling below ESS 0.3
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Union
 
 from pydantic import Field, model_validator
 
-from dishctl._base import StrictModel
+from dishctl._base import EXECUTION, StrictModel
 from dishctl.registry import DISH, MODELS
 
 PAPER_R = 4  # path-integral passes of the paper's DISH fits (DESIGN.md; the authors' code runs 1)
@@ -75,6 +75,32 @@ class BaselineConfig(StrictModel):
     vae_beta: float = Field(1.0, gt=0, description="Weight of the KL term of the zaz' VAE.")
 
 
+class ElboObjective(StrictModel):
+    """Minus the paper's ELBO (Eq. elbo), nats per window."""
+
+    kind: Literal["elbo"] = "elbo"
+
+
+class ElboPathObjective(StrictModel):
+    """Not the paper's objective: minus the ELBO plus `weight` nats per m^2 of the open-loop path loss
+    (`dishctl.latent.pathloss`): the squared planar root-position error over `horizon_s`, the state
+    inferred from the K frames before each start and rolled out without noise under the recorded
+    commands, i.e. the path the planner reads."""
+
+    kind: Literal["elbo+path"] = "elbo+path"
+    weight: float = Field(3000.0, gt=0, description="Nats per m^2 of path MSE added to minus the ELBO.")
+    horizon_s: float = Field(5.0, gt=0, description="Seconds each path-loss start is rolled out over (the "
+                             "planner's horizon: 5 s).")
+    start_every_s: float = Field(0.5, gt=0, description="Spacing of the path-loss starts along each episode.")
+    starts: int = Field(256, ge=1, description="Path-loss starts drawn per optimiser step (split across the shards "
+                        "like the windows).")
+
+
+#: The registered objectives of a fit, by the name a profile selects them with (`objective.kind`).
+OBJECTIVES: dict[str, type[StrictModel]] = {"elbo": ElboObjective, "elbo+path": ElboPathObjective}
+Objective = Annotated[Union[ElboObjective, ElboPathObjective], Field(discriminator="kind")]
+
+
 class FitLatentConfig(StrictModel):
     """The `fit-latent` stage: which model, how long, how to evaluate."""
 
@@ -82,7 +108,7 @@ class FitLatentConfig(StrictModel):
     apiae: APIAEConfig = Field(default_factory=APIAEConfig, description="DISH model settings.")
     baseline: BaselineConfig = Field(default_factory=BaselineConfig, description="Baseline settings.")
     epochs: int = Field(3000, ge=1, description="Passes over the training windows (authors: 3000).")
-    max_seconds: Optional[float] = Field(None, gt=0, description="Guard only: stop after this wall time "
+    max_seconds: Optional[float] = Field(None, gt=0, json_schema_extra=EXECUTION, description="Guard only: stop after this wall time "
                                          "(None: no limit); convergence is judged by early stopping.")
     batch_size: int = Field(128, ge=1, description="Windows per optimiser step.")
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (authors: 1e-3).")
@@ -114,14 +140,10 @@ class FitLatentConfig(StrictModel):
     warm_start: bool = Field(
         True, description="At iteration l >= 2, start from the iteration l-1 model of the same kind (its weights "
         "and feature normalisation) instead of a fresh initialisation; no effect at l = 1.")
-    warm_start_features: bool = Field(
-        False, description="Let a warm start cross to another feature set of the same size (e.g. 'vel90' -> "
-        "'vel90_step', which differ in the three root-motion columns): the weights are kept, the feature set and "
-        "the feature normalisation are the new data's.")
     num_threads: int = Field(2, ge=1, description="CPU threads of the fit: each batch is split into this many "
                              "shards computed in parallel, one torch intra-op thread each.")
     shard_workers: Literal["processes", "threads"] = Field(
-        "processes", description="How the num_threads shards of a batch run: in worker processes sharing the "
+        "processes", json_schema_extra=EXECUTION, description="How the num_threads shards of a batch run: in worker processes sharing the "
         "model's memory (scales with the cores) or in threads of this process (no processes to start; the "
         "APIAE's small ops serialise on the interpreter lock). The same numbers up to fp32 summation order, so "
         "not part of the artifact's config hash.")
@@ -149,17 +171,10 @@ class FitLatentConfig(StrictModel):
         "select", description="What early stopping waits on: 'select' = the selection metric (select_on); "
         "'objective' = the held-out objective (DISH: ELBO), so the fit runs until the ELBO stops rising while "
         "the kept weights are still the best by select_on.")
-    path_loss_weight: Optional[float] = Field(
-        None, gt=0, description="DISH only: add this many nats per m^2 of the open-loop path loss to minus the "
-        "ELBO (`dishctl.latent.pathloss`): the squared planar root-position error over path_horizon_s, the state "
-        "inferred from the K frames before each start and rolled out without noise under the recorded commands. "
-        "The held-out objective (early stopping, lr schedule) is then the same sum on held-out starts. None = the "
-        "paper's ELBO alone; not the paper's objective, so hashed only when set.")
-    path_horizon_s: float = Field(5.0, gt=0, description="Seconds of recorded motion each path-loss start is "
-                                  "rolled out over (the planner's horizon: 5 s).")
-    path_start_every_s: float = Field(0.5, gt=0, description="Spacing of the path-loss starts along each episode.")
-    path_starts: int = Field(256, ge=1, description="Path-loss starts drawn per optimiser step (split across the "
-                             "shards like the windows).")
+    objective: Objective = Field(
+        default_factory=lambda: ElboObjective(), description="What the fit minimises, a registered kind selected by "
+        "name (`OBJECTIVES`): 'elbo' = minus the paper's ELBO; 'elbo+path' = minus the ELBO plus the open-loop path "
+        "loss (DISH only). The held-out objective (early stopping, lr schedule, selection) is the same sum.")
     plot_rollouts: int = Field(9, ge=1, description="Open-loop model rollouts drawn in the rollout plot.")
     plot_seconds: float = Field(5.0, gt=0, description="Length of each plotted open-loop rollout.")
     plot_h: list[float] = Field(default_factory=lambda: [-1.0, -0.5, 0.0, 0.5, 1.0],
@@ -169,9 +184,14 @@ class FitLatentConfig(StrictModel):
     def _selection_needs_open_loop(self) -> "FitLatentConfig":
         if self.select_on == "root_err_5s" and self.open_loop_every is None:
             raise ValueError("select_on 'root_err_5s' needs open_loop_every (how often to compute it)")
-        if self.path_loss_weight is not None and self.model != DISH:
-            raise ValueError(f"path_loss_weight is for the DISH model only (this fit is {self.model!r})")
+        if self.path_loss is not None and self.model != DISH:
+            raise ValueError(f"objective 'elbo+path' is for the DISH model only (this fit is {self.model!r})")
         return self
+
+    @property
+    def path_loss(self) -> "ElboPathObjective | None":
+        """The path-loss settings when the objective adds it, else None."""
+        return self.objective if isinstance(self.objective, ElboPathObjective) else None
 
 
 class CommandScheduleConfig(StrictModel):

@@ -1,4 +1,4 @@
-"""The open-loop path loss of `fit_latent.path_loss_weight`: DISH's ELBO plus what the planner reads.
+"""The open-loop path loss of fit_latent.objective 'elbo+path': DISH's ELBO plus what the planner reads.
 
 The APIAE ELBO spends the 3-D latent on reconstructing all n_x features of a 1 s window; the
 planner reads only the root's planar path, seconds ahead. Issue 12 measured the gap: the
@@ -7,7 +7,7 @@ reference DISH model predicts the root 1.02 m off at 5 s, where shs' is 0.42 m o
 0.46-0.51 m when the inference and the dynamics are trained for the path too, with the ELBO kept
 in the loss. This module is that term, inside `fit-latent`:
 
-    loss = -ELBO (nats per window) + path_loss_weight * path MSE (m^2)
+    loss = -ELBO (nats per window) + objective.weight * path MSE (m^2)
 
 where the path MSE is the squared planar distance between the recorded root position and the
 model's, averaged over the S = path_horizon_s / dt steps after each start and over a minibatch of

@@ -41,7 +41,7 @@ ProgressFn = Callable[..., None]
 @dataclass
 class Batch:
     """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a); with
-    `fit_latent.path_loss_weight`, the path-loss starts of the step and the weight of their loss
+    the 'elbo+path' objective, the path-loss starts of the step and the weight of their loss
     (`dishctl.latent.pathloss`; DISH's `loss` adds path_weight times their path MSE)."""
 
     xn: Tensor
@@ -178,7 +178,7 @@ def fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Progr
     model. Resumes from `checkpoint` if it exists (the resumed run continues the same schedule).
     `scalars` is called with every row of the curve as it is made (e.g. a `dishctl.tblog.ScalarLog`).
     `episodes`: the held-out episodes of the open-loop root error (`cfg.open_loop_every`,
-    `cfg.select_on = 'root_err_5s'`) and, with `cfg.path_loss_weight`, of the held-out path loss;
+    `cfg.select_on = 'root_err_5s'`) and, with the 'elbo+path' objective, of the held-out path loss;
     `train_episodes`: the training episodes the path loss is fitted on (`dishctl.latent.pathloss`).
 
     Subnormal floats are flushed to zero while fitting: the particle weights put gradients of
@@ -267,17 +267,18 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
 def _path_starts(cfg: FitLatentConfig, model: InternalModel, train_episodes: Sequence[EpisodeSequence] | None,
                  held_episodes: Sequence[EpisodeSequence] | None) -> tuple[PathStarts | None, PathStarts | None]:
     """(training, held-out) starts of the path loss, in the model's normalisation; (None, None)
-    without `cfg.path_loss_weight`."""
-    if cfg.path_loss_weight is None:
+    unless the objective is 'elbo+path'."""
+    pl = cfg.path_loss
+    if pl is None:
         return None, None
     if model.kind != DISH:
-        raise DataError(f"fit_latent.path_loss_weight is for the DISH model only, not {model.kind!r}")
+        raise DataError(f"fit_latent.objective 'elbo+path' is for the DISH model only, not {model.kind!r}")
     out = []
     for what, eps in (("training", train_episodes), ("held-out", held_episodes)):
-        p = path_starts(eps or (), model, cfg.apiae.K, cfg.path_horizon_s, cfg.path_start_every_s)
+        p = path_starts(eps or (), model, cfg.apiae.K, pl.horizon_s, pl.start_every_s)
         if p is None:
-            raise DataError(f"fit_latent.path_loss_weight: no {what} episode is long enough for a "
-                            f"{cfg.path_horizon_s:g} s path after {cfg.apiae.K} frames of history")
+            raise DataError(f"fit_latent.objective 'elbo+path': no {what} episode is long enough for a "
+                            f"{pl.horizon_s:g} s path after {cfg.apiae.K} frames of history")
         out.append(p.to(cfg.device))
     return out[0], out[1]
 
@@ -356,23 +357,18 @@ def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel 
         model = make_model(cfg, train.meta)
         model.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
         return model
-    mismatch = model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x
-    cross = mismatch and cfg.warm_start_features and model.n_x == train.meta.n_x
-    if mismatch and not cross:
+    if model.meta.feature_set != train.meta.feature_set or model.n_x != train.meta.n_x:
         raise DataError(f"the windows have feature set {train.meta.feature_set!r} (n_x={train.meta.n_x}), the model "
-                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})"
-                        + ("; fit_latent.warm_start_features=true crosses between sets of one size" if model.n_x == train.meta.n_x else ""))
+                        f"was built for {model.meta.feature_set!r} (n_x={model.n_x})")
     if model.kind != cfg.model:
         raise DataError(f"warm start from a {model.kind!r} model, but the fit is configured for {cfg.model!r}")
     # The weights are the start; the hyper-parameters (e.g. apiae.noise_dt, K) are this fit's config.
-    fresh = make_model(cfg, train.meta if cross else model.meta)
+    fresh = make_model(cfg, model.meta)
     try:
         fresh.load_state_dict(model.state_dict())
     except RuntimeError as e:
         raise DataError(f"warm start: the model's architecture differs from this fit's config "
                         f"({str(e).splitlines()[0]})") from None
-    if cross:  # the new features' meaning and scale: the data's normalisation (the weights are the start)
-        fresh.set_normalisation(x_mean=train.x_mean, x_std=train.x_std, a_mean=train.a_mean, a_std=train.a_std)
     return fresh
 
 
@@ -395,7 +391,7 @@ def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optim
                  gen: torch.Generator, B: int, cfg: FitLatentConfig, epoch: int, device: str,
                  paths: PathStarts | None = None) -> dict[str, float]:
     """One pass over the training windows in full batches of B (a non-finite batch is skipped), each
-    with `cfg.path_starts` path-loss starts drawn at random when `paths` is given; the curve row with
+    with `cfg.path_loss.starts` path-loss starts drawn at random when `paths` is given; the curve row with
     the mean training statistics and the throughput."""
     t0 = time.perf_counter()
     n = len(tr)
@@ -404,9 +400,9 @@ def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optim
     steps = skipped = 0
     for i in range(0, n - B + 1, B):  # full batches only: every step sees B windows
         batch = tr.batch(perm[i:i + B].to(device))
-        if paths is not None:
-            pick = torch.randint(0, len(paths), (cfg.path_starts,), generator=gen)
-            batch.path, batch.path_weight = paths.subset(pick.to(device)), float(cfg.path_loss_weight or 0.0)
+        if paths is not None and cfg.path_loss is not None:
+            pick = torch.randint(0, len(paths), (cfg.path_loss.starts,), generator=gen)
+            batch.path, batch.path_weight = paths.subset(pick.to(device)), cfg.path_loss.weight
         opt.zero_grad(set_to_none=True)
         loss, stats = sharded(model, batch, gen)
         if not math.isfinite(loss):
@@ -457,7 +453,7 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
     if cfg.open_loop_every is not None and episodes and prog.n_evals % cfg.open_loop_every == 0:
         row.update(open_loop_row(model, episodes, cfg))
     prog.n_evals += 1
-    obj = held_objective(cfg.model, row, cfg.path_loss_weight)
+    obj = held_objective(cfg.model, row, cfg.path_loss.weight if cfg.path_loss else None)
     if math.isnan(prog.best_obj):  # a checkpoint from before best_obj: `best` was the objective's
         prog.best_obj = prog.best if cfg.select_on == "objective" else math.inf
     if _improves(obj, prog.best_obj, cfg.early_stop_min_delta, cfg.early_stop_min_delta_abs):

@@ -8,7 +8,7 @@ navigation, first command applied.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Union
 
 from pydantic import Field
 
@@ -93,6 +93,29 @@ class EvaluateConfig(StrictModel):
     num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
 
 
+class EuclideanGoal(StrictModel):
+    """The paper's goal term -|p_goal - p_k|^2."""
+
+    kind: Literal["euclidean"] = "euclidean"
+
+
+class GeodesicGoal(StrictModel):
+    """Not the paper's: -d_geo(p_k)^2, the length of the shortest route round the obstacles that keeps
+    body_radius + clearance_margin + route_margin from them (a cost-to-go that knows the map, so a pocket
+    with the goal beyond it is no local optimum; `dishctl.planning.rewards.GeodesicGoalReward`). With it
+    even the greedy planner has a route out of the bug trap."""
+
+    kind: Literal["geodesic"] = "geodesic"
+    route_margin: float = Field(0.3, ge=0.0, le=5.0, description="Extra clearance [m] a route keeps beyond the crash "
+                                "radius, so a gap narrower than 2 x (body_radius + clearance_margin + route_margin) is "
+                                "no route (0.3: the shipped navigations' value).")
+
+
+#: The registered goal distances of the navigation reward, by the name a profile (or `--goal`) selects.
+GOAL_DISTANCES: dict[str, type[StrictModel]] = {"euclidean": EuclideanGoal, "geodesic": GeodesicGoal}
+GoalDistance = Annotated[Union[EuclideanGoal, GeodesicGoal], Field(discriminator="kind")]
+
+
 class NavigateConfig(StrictModel):
     """`dishctl navigate`: reach a goal through a map's obstacles with the navigation reward."""
 
@@ -106,12 +129,10 @@ class NavigateConfig(StrictModel):
     bounds_are_walls: bool = Field(True, description="Treat leaving the map bounds as a crash in the planning reward.")
     crash_depth_weight: float = Field(0.0, ge=0.0, description="A planned position inside an inflated obstacle pays crash_penalty * (1 + crash_depth_weight * depth / r), r the inflation radius (body_radius + clearance_margin) (0 = the paper's flat penalty). With the flat penalty, once the humanoid is inside the inflation every particle crashes alike and the plan is noise.")
     clearance_margin: float = Field(0.0, ge=0.0, description="Extra distance [m] beyond the map's body_radius at which a planned root position counts as a crash (room for the internal model's prediction error); the contact metrics still use the physical obstacles.")
-    goal_distance: Literal["euclidean", "geodesic"] = Field(
-        "euclidean", description="The reward's distance to the goal: 'euclidean' -|p_goal - p_k|^2 (the paper's); 'geodesic' "
-        "-d_geo(p_k)^2, the length of the shortest route round the obstacles that keeps body_radius + clearance_margin + "
-        "route_margin from them (a cost-to-go that knows the map, so a pocket with the goal beyond it is no local optimum; "
-        "dishctl.planning.rewards.GeodesicGoalReward). Not the paper's: with it even the greedy planner has a route out of the bug trap.")
-    route_margin: float = Field(0.0, ge=0.0, le=5.0, description="Under goal_distance 'geodesic': extra clearance [m] a route keeps beyond the crash radius, so a gap narrower than 2 x (body_radius + clearance_margin + route_margin) is no route.")
+    goal_distance: GoalDistance = Field(
+        default_factory=lambda: EuclideanGoal(), description="The reward's distance to the goal, a registered kind "
+        "selected by name (`GOAL_DISTANCES`): 'euclidean' (the paper's) or 'geodesic' (a map-aware cost-to-go, not the "
+        "paper's).")
     lead_in_s: float = Field(
         0.0, ge=0.0, le=5.0, description="Running start [s]: the humanoid is reset this long behind the map's start (by the straight clip's "
         "own displacement over that time, along the start heading) and walks it under pi(a|s,h) at the straight task's command, so the "

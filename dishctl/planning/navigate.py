@@ -56,7 +56,8 @@ def run_navigation_episode(
     if model.control == "a" and not ccfg.apply_sequence:
         ccfg = ccfg.model_copy(update={"apply_sequence": True})
     reward = navigation_reward(spec, cfg.crash_penalty, cfg.reach_bonus, cfg.bounds_are_walls, cfg.clearance_margin,
-                                cfg.crash_depth_weight, cfg.goal_distance, cfg.route_margin)
+                                cfg.crash_depth_weight, cfg.goal_distance.kind,
+                                getattr(cfg.goal_distance, "route_margin", 0.0))
     ctl = HierarchicalController(model, planner_config(cfg), ccfg, generator)
     return ctl.run(plant, reward, spec.time_limit, goal=spec.goal_xy, goal_radius=spec.goal.radius, on_step=on_step,
                    history=history)

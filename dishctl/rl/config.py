@@ -12,7 +12,7 @@ from typing import Literal, Optional
 
 from pydantic import Field, model_validator
 
-from dishctl._base import StrictModel
+from dishctl._base import EXECUTION, StrictModel
 
 
 class NetworkConfig(StrictModel):
@@ -176,10 +176,11 @@ class ImitateConfig(StrictModel):
         description="relative probability of drawing each trained task at an episode start (and at a switch, "
         "among the others); None: uniform. Not in DeepMimic (one clip per policy): a flagged option for a weak task",
     )
-    total_samples: int = Field(2_000_000, gt=0, description="stop after this many samples")
+    total_samples: int = Field(2_000_000, gt=0, json_schema_extra=EXECUTION,
+                               description="stop after this many samples (asking for more extends the same artifact)")
     checkpoint_every: int = Field(10, gt=0, description="iterations between checkpoints")
     max_wall_s: Optional[float] = Field(
-        None, gt=0, description="stop (checkpointed, resumable) once this call has trained this long [s]; time boxes"
+        None, gt=0, json_schema_extra=EXECUTION, description="stop (checkpointed, resumable) once this call has trained this long [s]; time boxes"
     )
     keep_checkpoints: int = Field(3, ge=1, description="numbered checkpoints kept besides latest.pt")
     seed: int = Field(0, description="the run's one seed")

@@ -42,9 +42,6 @@ MAX_ITERATIONS = 10  # the cap of L (`-L`) and of `--iter`
 #: The config schema version, part of every artifact's identity: bump it when a change of the config's
 #: shape or meaning is meant to make every artifact made before it stale.
 CONFIG_SCHEMA_VERSION = 2
-#: The config schema version, part of every artifact's identity: bump it when a change of the config's
-#: shape or meaning is meant to make every artifact made before it stale.
-CONFIG_SCHEMA_VERSION = 2
 
 
 def check_iteration(iteration: int, flag: str = "--iter") -> int:

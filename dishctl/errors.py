@@ -31,6 +31,11 @@ class DataError(DishError):
     """Data content is unusable (NaNs, empty, shape mismatch); the message says where."""
 
 
+class InfeasibleError(DishError):
+    """A task the walker cannot do (a path that turns tighter than it can, a path outside the map, a
+    generated map with no route for its body): the message says where and by how much."""
+
+
 class NotBuiltError(DishError):
     """A stage or option whose machinery does not exist yet."""
 

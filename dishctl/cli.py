@@ -547,6 +547,49 @@ def artifacts_verify(
     _guard(go)
 
 
+@artifacts_app.command("export")
+def artifacts_export(
+    run_name: str = typer.Argument(..., help="Run whose finished artifacts to export."),
+    output: Path = typer.Option(..., "--output", "-o", help="Archive to write (.tar, or .tar.gz / .tgz compressed)."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Write a run's finished artifacts with their manifests to one tar archive (verified first)."""
+
+    def go():
+        from dishctl.transfer import export_run
+
+        res = export_run(_store_at(root, config), run_name, output)
+        out.print(f"exported run {res.run!r}: {len(res.artifacts)} artifacts, {res.bytes / 1e6:.1f} MB of payload "
+                  f"-> {res.archive}", highlight=False, soft_wrap=True)
+        if res.outside_inputs:
+            out.print(f"[yellow]note[/]: inputs from other runs are not in the archive: {', '.join(res.outside_inputs)}",
+                      highlight=False, soft_wrap=True)
+
+    _guard(go)
+
+
+@artifacts_app.command("import")
+def artifacts_import(
+    archive: Path = typer.Argument(..., help="Archive made by `dishctl artifacts export`."),
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+) -> None:
+    """Put an exported run into the artifact root, every manifest and file verified by sha256 first
+    (a tampered or truncated archive writes nothing)."""
+
+    def go():
+        from dishctl.transfer import import_archive
+
+        res = import_archive(_store(root if root is not None else _root_from_config(config)), archive)
+        present = f" ({len(res.present)} already present, unchanged)" if res.present else ""
+        out.print(f"imported run {res.run!r} from {res.archive}: {len(res.artifacts)} artifacts{present}, "
+                  f"{res.bytes / 1e6:.1f} MB verified", highlight=False, soft_wrap=True)
+        if res.outside_inputs:
+            out.print(f"[yellow]note[/]: inputs from other runs, not in the archive: {', '.join(res.outside_inputs)}",
+                      highlight=False, soft_wrap=True)
+
+    _guard(go)
+
+
 def _root_from_config(config: Optional[Path]) -> Path:
     if config is None:
         return Path("artifacts")

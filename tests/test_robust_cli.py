@@ -103,7 +103,7 @@ def test_frozen_reference_survives_a_mistyped_map(tmp_path):
     dst = tmp_path / "reference"
     for name in ("imitate", "fit-latent-dish", "navigate-bugtrap-particle-dish"):
         shutil.copytree(src / "iter-1" / name, dst / "iter-1" / name)
-    shutil.copy(src / "FROZEN", dst / "FROZEN")
+    ArtifactStore(tmp_path).freeze("reference")
     manifest = (dst / "iter-1/navigate-bugtrap-particle-dish/manifest.json").read_bytes()
     result = runner.invoke(app, ["navigate", "--run", "reference", "--iter", "1", "--map", "bugtrap.yaml",
                                  "--artifacts", str(tmp_path)])

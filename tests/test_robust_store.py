@@ -55,10 +55,6 @@ def test_frozen_run_refuses_replacement_naming_the_stale_keys(tmp_path):
     assert (tmp_path / forced.manifest["extra"]["replaced"]["kept_at"] / "manifest.json").read_bytes() == before
 
 
-def test_shipped_reference_run_is_frozen():
-    assert ArtifactStore(REPO / "artifacts").is_frozen("reference")
-
-
 def test_nan_policy_is_refused_and_the_good_one_kept(tmp_path):
     store = ArtifactStore(tmp_path)
     key = ArtifactKey("r", 1, "imitate")

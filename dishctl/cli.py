@@ -30,6 +30,9 @@ app = typer.Typer(
 )
 artifacts_app = typer.Typer(no_args_is_help=True, help="List, inspect and verify artifacts.")
 app.add_typer(artifacts_app, name="artifacts")
+from dishctl.cli_maps import maps_app  # noqa: E402  (`dishctl maps generate`; it reads _guard from here when run)
+
+app.add_typer(maps_app, name="maps")
 
 out = Console()
 err = Console(stderr=True)

@@ -89,3 +89,32 @@ def test_critic_warmup_leaves_actor_untouched(tmp_path):
     for k, v in fresh.actor.state_dict().items():
         assert torch.equal(v, d["learner"]["actor"][k]), k
     assert any(not torch.equal(v, d["learner"]["critics"][k]) for k, v in fresh.critics.state_dict().items())
+
+
+def test_concurrent_actor_and_critic_steps_equal_the_sequential_update():
+    # the actor's and the critics' steps run in two threads: the result must be the interleaved loop's, bit for bit
+    from dishctl.rl.envs import env_facts
+    from dishctl.rl.ppo import PPOLearner, build_batch
+    from dishctl.rl.sampler import InlineSampler, WorkerArgs
+    from dishctl.rl.train import env_spec_of
+
+    cfg = toy_config(ppo={"epochs": 2, "desired_kl": 0.01, "batch_size": 512, "minibatch_size": 96})
+    spec = env_spec_of(cfg)
+    facts = env_facts(spec)
+    learners = [PPOLearner(facts, 1, 3, cfg.network, cfg.ppo, 5) for _ in range(2)]
+    learners[1].concurrent_update = False
+    assert learners[0].concurrent_update
+    sampler = InlineSampler([WorkerArgs(spec, 4, i, 5, cfg.command_weights, cfg.task_ids()) for i in range(2)])
+    sampler.reseed(0)
+    stats = [[], []]
+    for it in range(3):
+        batch = build_batch(sampler.sample(learners[0].policy_params(0.2, 0.6), 64))
+        for learner, st in zip(learners, stats):
+            st.append(learner.update(batch, noise=0.2, train_actor=it > 0))
+    for a, b in zip(*stats):
+        assert all(a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])) for k in a), (a, b)
+    for part in ("actor", "critics"):
+        sa, sb = learners[0].state_dict()[part], learners[1].state_dict()[part]
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), (part, k)
+    assert learners[0].actor_lr == learners[1].actor_lr

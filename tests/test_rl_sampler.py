@@ -11,7 +11,16 @@ import torch
 from dishctl.rl.config import ToyEnvConfig
 from dishctl.rl.envs import EnvSpec
 from dishctl.rl.networks import Actor
-from dishctl.rl.sampler import InlineSampler, LocalSampler, RolloutWorker, WorkerArgs, WorkerFailure, make_sampler
+from dishctl.rl.sampler import (
+    InlineSampler,
+    LocalSampler,
+    RolloutWorker,
+    WorkerArgs,
+    WorkerFailure,
+    gaussian_logp,
+    make_sampler,
+    numpy_mlp_forward,
+)
 
 torch.set_num_threads(1)
 W = [-1.0, 0.0, 1.0]
@@ -49,6 +58,30 @@ def test_segment_contents_follow_the_interface():
     assert 0.3 < seg.exp.mean() < 0.7 and np.all(seg.logp[~seg.exp] == 0) and np.all(seg.logp[seg.exp] != 0)
     assert all(e["length"] == 20 for e in seg.episodes if not e["fell"])
 
+
+
+def test_recorded_actions_and_log_densities_are_those_of_the_policy():
+    # the worker's buffered forward and its one-pass log-densities give what the formulas give per step
+    spec = EnvSpec("toy", ToyEnvConfig(episode_steps=25).model_dump())
+    p = _params(noise=0.3, rate=0.5)
+    w = RolloutWorker(spec, 3, 0, 1, W, [0, 1, 2], switch_every_s=(0.2, 0.4))
+    w.reseed(4)
+    seg = w.sample(p, 60)
+    x = np.concatenate([(seg.s.astype(np.float64) - p["s_mean"]) / p["s_std"], seg.h], axis=-1).astype(np.float32)
+    mu = numpy_mlp_forward(p["layers"], x.reshape(-1, x.shape[-1])).reshape(3, 60, -1)
+    np.testing.assert_allclose(seg.a_norm[~seg.exp], mu[~seg.exp], rtol=1e-5, atol=1e-6)  # other batch size: ulps
+    ref = gaussian_logp(seg.a_norm[seg.exp].astype(np.float64) - mu[seg.exp], 0.3)
+    np.testing.assert_allclose(seg.logp[seg.exp], ref, rtol=1e-4, atol=1e-4)
+    assert np.all(seg.logp[~seg.exp] == 0) and len(np.unique(seg.task)) == 3
+
+
+def test_buffered_forward_is_bit_identical():
+    g = np.random.default_rng(0)
+    layers = _params()["layers"]
+    for B in (1, 3):
+        x = g.standard_normal((B, 9)).astype(np.float32)
+        out = [np.empty((B, W_.shape[0]), np.float32) for W_, _ in layers]
+        np.testing.assert_array_equal(numpy_mlp_forward(layers, x, out), numpy_mlp_forward(layers, x))
 
 def test_local_processes_give_the_same_segments_as_inline():
     spec = EnvSpec("toy", ToyEnvConfig(episode_steps=30).model_dump())

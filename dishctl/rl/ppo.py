@@ -19,6 +19,7 @@ Losses: critic 0.5 mean (norm(G) - V_norm(s))^2; actor -mean(min(A rho, A clip(r
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,6 +119,7 @@ class PPOLearner:
         # DeepMimic: map [val_min, val_max] to [-1, 1]; 'running' starts there and then follows the targets
         self.val_norm.set_mean_std([0.5 * (val_min + val_max)], [0.5 * (val_max - val_min)])
         self.gen = torch.Generator().manual_seed(int(seed) + 1)  # minibatch shuffles
+        self.concurrent_update = self.device.type == "cpu"  # actor and critic steps in two threads (same result)
         self._build_optimizers()
 
     def _build_optimizers(self) -> None:
@@ -193,26 +195,51 @@ class PPOLearner:
 
         mb = cfg.minibatch_size
         n_mb = int(math.ceil(N * T / mb))
-        stats = {"critic_loss": 0.0, "actor_loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "bound_loss": 0.0}
-        n_actor_steps = 0
+        perms = []  # (perm_v, perm_e) per epoch, drawn in the order the sequential loop drew them
         valid = torch.arange(N * T)
         for _ in range(cfg.epochs):
             perm_v = valid[torch.randperm(N * T, generator=self.gen)]
             perm_e = x.exp_idx[torch.randperm(n_exp, generator=self.gen)] if n_exp else x.exp_idx
-            for j in range(n_mb):
-                ci = perm_v[(torch.arange(j * mb, (j + 1) * mb) % (N * T))].to(self.device)
-                stats["critic_loss"] += self._critic_step(x.s_n[ci], x.task[ci], x.tar_norm[ci])
-                if not do_actor:
-                    continue
-                ai = perm_e[(torch.arange(j * mb, (j + 1) * mb) % n_exp)].to(self.device)
-                terms = self._actor_step(x.s_n[ai], x.h[ai], x.a_n[ai], x.old_logp[ai], adv_t[ai], noise, a_lo, a_hi,
-                                         None if mu_old is None else mu_old[ai])
-                for k, v in terms.items():
-                    stats[k] += v
-                n_actor_steps += 1
-        stats["critic_loss"] /= cfg.epochs * n_mb
-        for k in ("actor_loss", "clip_frac", "approx_kl", "bound_loss"):
-            stats[k] = stats[k] / n_actor_steps if n_actor_steps else float("nan")
+            perms.append((perm_v, perm_e))
+
+        def critic_pass() -> float:
+            loss = 0.0
+            for perm_v, _ in perms:
+                for j in range(n_mb):
+                    ci = perm_v[(torch.arange(j * mb, (j + 1) * mb) % (N * T))].to(self.device)
+                    loss += self._critic_step(x.s_n[ci], x.task[ci], x.tar_norm[ci])
+            return loss
+
+        def actor_pass() -> tuple[dict[str, float], int]:
+            acc = {"actor_loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "bound_loss": 0.0}
+            steps = 0
+            for _, perm_e in perms if do_actor else []:
+                for j in range(n_mb):
+                    ai = perm_e[(torch.arange(j * mb, (j + 1) * mb) % n_exp)].to(self.device)
+                    terms = self._actor_step(x.s_n[ai], x.h[ai], x.a_n[ai], x.old_logp[ai], adv_t[ai], noise, a_lo,
+                                             a_hi, None if mu_old is None else mu_old[ai])
+                    for k, v in terms.items():
+                        acc[k] += v
+                    steps += 1
+            return acc, steps
+
+        # The actor and the critics share no parameter, optimiser or generator: their step sequences
+        # are independent, so on the CPU they run at once in two threads (torch releases the GIL
+        # inside its ops) and the update takes ~max(actor, critic), not the sum. The critic thread
+        # gets the learner's torch thread count (OpenMP's is per thread): every op then computes
+        # exactly what it computed in the interleaved sequential loop, bit for bit.
+        if self.concurrent_update:
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dishctl-critic", initializer=torch.set_num_threads,
+                                    initargs=(torch.get_num_threads(),)) as pool:
+                critic_future = pool.submit(critic_pass)
+                actor_stats, n_actor_steps = actor_pass()
+                critic_loss = critic_future.result()
+        else:
+            critic_loss = critic_pass()
+            actor_stats, n_actor_steps = actor_pass()
+        stats: dict[str, float] = {"critic_loss": critic_loss / (cfg.epochs * n_mb)}
+        for k, v in actor_stats.items():
+            stats[k] = v / n_actor_steps if n_actor_steps else float("nan")
         stats["actor_lr"] = self.actor_lr
         stats.update(adv_mean=adv.mean, adv_std=adv.std, n_exp=float(n_exp), actor_trained=float(n_actor_steps > 0),
                      value_mean=float(adv.v.mean()), target_mean=float(adv.G.mean()))

@@ -102,11 +102,19 @@ class Segment(Steps):
     n_plans: int = 0
 
 
-def numpy_mlp_forward(params: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
-    """ReLU MLP from numpy (W (out, in), b) pairs: x (B, in) -> (B, out), float32 (the worker's actor)."""
+def numpy_mlp_forward(params: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray,
+                      out: list[np.ndarray] | None = None) -> np.ndarray:
+    """ReLU MLP from numpy (W (out, in), b) pairs: x (B, in) -> (B, out), float32 (the worker's actor).
+
+    out: one float32 buffer (B, out_i) per layer to compute into (the worker's per-step calls then
+    allocate nothing); the result is the last buffer, bit-for-bit what the allocating path gives."""
     y = x
     for i, (W, b) in enumerate(params):
-        y = y @ W.T + b
+        if out is None:
+            y = y @ W.T + b
+        else:
+            y = np.matmul(y, W.T, out=out[i])
+            y += b
         if i < len(params) - 1:
             np.maximum(y, 0.0, out=y)
     return y
@@ -137,7 +145,7 @@ class RolloutWorker:
         self.restart = restart
         self.envs = [make_env(env_spec) for _ in range(n_envs)]
         self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0, worker_index, restart]))
-        self.obs: list[np.ndarray] = [None] * n_envs  # type: ignore[list-item]
+        self.obs = np.zeros((n_envs, 0))  # (E, n_s) float64 current states; sized at the first reset
         self.info: list[dict] = [{} for _ in range(n_envs)]  # the last info of each env (the planner reads it)
         self.commander = None
         if commander is not None:
@@ -178,7 +186,10 @@ class RolloutWorker:
         t = self._draw_task(self.tasks, self.task_weights)
         h = np.array([self.w[t]])  # iteration 1: h = w^T onehot(t)
         obs, info = self.envs[e].reset(seed=int(self.rng.integers(2**31 - 1)), options={"task": t, "h": h, "phase": None})
-        self.obs[e], self.info[e] = np.asarray(obs, dtype=np.float64), info
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.obs.shape[1] != obs.shape[0]:
+            self.obs = np.zeros((self.n_envs, obs.shape[0]))
+        self.obs[e], self.info[e] = obs, info
         if self.commander is not None:  # iteration >= 2: h planned from the first frame
             h = self.commander.start(e, self.envs[e], info)
             self.envs[e].set_command(h)
@@ -215,22 +226,30 @@ class RolloutWorker:
         self._draw_switch(e)
 
     def sample(self, params: dict[str, Any], n_steps: int) -> Segment:
+        """n_steps steps of every env with the policy `params` (see `PPOLearner.policy_params`).
+
+        The per-step policy work is one batched forward over the E envs into buffers allocated
+        once here; the log-densities are computed once for the whole segment at the end. Every
+        array and every draw of the generator is what the step-by-step formulas give, in the same
+        order (the samples do not depend on these shortcuts)."""
         t_start = time.perf_counter()
         if self.reseed_key is None:
             self.reseed(0)
         E, T = self.n_envs, n_steps
         layers = params["layers"]
-        s_mean, s_std = params["s_mean"], params["s_std"]
+        # float32 -> float64 is exact: the same values numpy's own upcast in (S - mean) / std uses
+        s_mean = np.asarray(params["s_mean"]).astype(np.float64)
+        s_std = np.asarray(params["s_std"]).astype(np.float64)
         a_mean, a_std = params["a_mean"], params["a_std"]
         noise, rate, s_clip = float(params["noise"]), float(params["rate"]), float(params.get("s_clip", np.inf))
-        n_s = self.obs[0].shape[0]
+        n_s = self.obs.shape[1]
         n_a = a_mean.shape[0]
         n_h = self.h.shape[1]
         s = np.zeros((E, T, n_s), np.float32)
         h = np.zeros((E, T, n_h), np.float32)
         task = np.zeros((E, T), np.int64)
         a_norm = np.zeros((E, T, n_a), np.float32)
-        logp = np.zeros((E, T), np.float32)
+        eps_all = np.zeros((E, T, n_a))  # the scaled exploration noise, for the log-densities
         exp = np.zeros((E, T), bool)
         r = np.zeros((E, T), np.float32)
         term = np.zeros((E, T), bool)
@@ -238,6 +257,9 @@ class RolloutWorker:
         trunc_idx: list[tuple[int, int]] = []
         trunc_s: list[np.ndarray] = []
         episodes: list[dict] = []
+        x_in = np.zeros((E, n_s + n_h), np.float32)  # [norm(s), h], the actor's input
+        fwd_out = [np.zeros((E, W.shape[0]), np.float32) for W, _ in layers]
+        clip = math.isfinite(s_clip)
         t_env = t_pol = 0.0
         cmd = self.commander
         if cmd is not None:
@@ -246,18 +268,19 @@ class RolloutWorker:
             tp = time.perf_counter()
             for e_due in np.flatnonzero(self.ep_len >= self.next_switch):
                 self._switch(int(e_due))
-            S = np.stack(self.obs)  # (E, n_s)
+            S = self.obs  # (E, n_s), rewritten in place by the steps below only after it is stored
             x = (S - s_mean) / s_std
-            if math.isfinite(s_clip):
+            if clip:
                 x = np.clip(x, -s_clip, s_clip)
-            mu = numpy_mlp_forward(layers, np.concatenate([x, self.h], axis=1).astype(np.float32))  # (E, n_a)
+            x_in[:, :n_s] = x
+            x_in[:, n_s:] = self.h
+            mu = numpy_mlp_forward(layers, x_in, fwd_out)  # (E, n_a)
             is_exp = self.rng.random(E) < rate
             eps = self.rng.standard_normal((E, n_a)) * noise * is_exp[:, None]
-            an = mu + eps
+            an = mu + eps  # float64
             s[:, k], h[:, k], task[:, k] = S, self.h, self.task
-            a_norm[:, k], exp[:, k] = an, is_exp
-            logp[:, k] = np.where(is_exp, gaussian_logp(eps, noise), 0.0)
-            act = an.astype(np.float64) * a_std + a_mean  # raw DeepMimic action (PD targets)
+            a_norm[:, k], exp[:, k], eps_all[:, k] = an, is_exp, eps
+            act = an * a_std + a_mean  # raw DeepMimic action (PD targets)
             t_pol += time.perf_counter() - tp
             for e in range(E):
                 te = time.perf_counter()
@@ -276,18 +299,21 @@ class RolloutWorker:
                                      "fell": bool(terminated)})
                     self._reset_env(e)
                 else:
-                    self.obs[e], self.info[e] = np.asarray(obs, dtype=np.float64), info
+                    self.obs[e], self.info[e] = obs, info
                     if cmd is not None:
                         h_new = cmd.after_step(e, self.envs[e], info, self.h[e])
                         if h_new is not None:
                             self.envs[e].set_command(h_new)
                             self.h[e] = h_new
+        tp = time.perf_counter()
+        logp = np.where(exp, gaussian_logp(eps_all, noise), 0.0).astype(np.float32)
+        t_pol += time.perf_counter() - tp
         plan_s, n_plans = (cmd.plan_s, cmd.n_plans) if cmd is not None else (0.0, 0)
         return Segment(
             s=s, h=h, task=task, a_norm=a_norm, logp=logp, exp=exp, r=r, terminated=term, truncated=trunc,
             trunc_idx=np.asarray(trunc_idx, dtype=np.int64).reshape(-1, 2),
             trunc_s=np.asarray(trunc_s, dtype=np.float32).reshape(-1, n_s),
-            s_last=np.stack(self.obs).astype(np.float32), episodes=episodes,
+            s_last=self.obs.astype(np.float32), episodes=episodes,
             worker=self.worker_index, restart=self.restart, env_time_s=t_env, policy_time_s=t_pol,
             wall_s=time.perf_counter() - t_start, plan_time_s=plan_s, n_plans=n_plans,
         )

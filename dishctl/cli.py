@@ -11,9 +11,10 @@ import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 import typer
+import typer.core
 from rich import box
 from rich.console import Console
 from rich.markup import escape
@@ -22,7 +23,36 @@ from rich.table import Table
 
 from dishctl.errors import DishError
 
+out = Console()
+err = Console(stderr=True)
+
+
+class _OneLineUsageErrors(typer.core.TyperGroup):
+    """Typer's usage errors (`--iter abc`, an unknown option) as the project's one red line and exit
+    code 2, like every other mistake, instead of typer's boxed usage panel."""
+
+    def main(self, args: Optional[Sequence[str]] = None, prog_name: Optional[str] = None,
+             complete_var: Optional[str] = None, standalone_mode: bool = True, windows_expand_args: bool = True,
+             **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, windows_expand_args, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except typer.TyperException as exc:  # click's UsageError, BadParameter, NoSuchOption, ...
+            if type(exc).__name__ != "NoArgsIsHelpError":  # that one has printed the help, which is the answer
+                ctx = getattr(exc, "ctx", None)
+                hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+                err.print(f"[bold red]error:[/] {escape(exc.format_message())}{escape(hint)}", highlight=False,
+                          soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            err.print("[yellow]aborted[/]")
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineUsageErrors,
     add_completion=False,
     no_args_is_help=True,
     help="DISH (Ha, Park et al., ICRA 2021) as staged, reproducible CLI invocations. "
@@ -33,9 +63,6 @@ app.add_typer(artifacts_app, name="artifacts")
 from dishctl.cli_maps import maps_app  # noqa: E402  (`dishctl maps generate`; it reads _guard from here when run)
 
 app.add_typer(maps_app, name="maps")
-
-out = Console()
-err = Console(stderr=True)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 _STATE = {"verbose": False}
@@ -133,6 +160,13 @@ def load_run_config(config: Optional[Path], run: Optional[str], seed: Optional[i
     from dishctl.config import load_run_config as _load
 
     overrides = list(sets or [])
+    for s in overrides:  # the flags own these: a --set beside them would silently lose to one of them
+        key = s.split("=", 1)[0].strip()
+        if key in ("run", "artifact_root"):
+            from dishctl.errors import ConfigError
+
+            flag = "--run" if key == "run" else "--artifacts"
+            raise ConfigError(f"--set {s}: set {key} with {flag} {s.split('=', 1)[1].strip() if '=' in s else '...'}")
     if run is not None:
         overrides.append(f"run={run}")
     if seed is not None:
@@ -319,7 +353,8 @@ def pipeline(
         def announce(step: str, res: Any) -> None:
             _print_result(step, res)
 
-        with captured_c_output():
+        # one pipeline per run: a second one would interleave with this one stage by stage
+        with store.run_lock(cfg.run), captured_c_output():
             with RichProgress() as progress:
                 pl.run_pipeline(cfg, store, force=force, progress=progress, on_stage=announce,
                                 on_start=lambda s: err.print(f"[bold cyan]>> {s}[/]"))

@@ -829,9 +829,8 @@ class ArtifactStore:
 
 
 def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
-    """Load a torch payload without running code (`weights_only=True`); refuse anything else."""
-    import pickle
-
+    """Load a torch payload without running code (`weights_only=True`); refuse anything else with
+    `ArtifactError` in our words (`torch_load_problem`)."""
     import torch
 
     try:
@@ -839,10 +838,26 @@ def load_torch(path: str | Path, what: str = "checkpoint") -> Any:
     except FileNotFoundError:
         raise ArtifactError(f"{path}: {what} not found") from None
     except Exception as exc:  # noqa: BLE001  (a corrupt file raises KeyError, IndexError, struct.error, ...)
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if not isinstance(exc, (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError)):
-            first = f"corrupt or truncated: {type(exc).__name__} {first}"
-        raise ArtifactError(f"{path}: refused to load {what}: not a tensor-only torch file ({first[:160]})") from None
+        raise ArtifactError(f"{path}: {torch_load_problem(path, what, exc)}") from None
+
+
+def torch_load_problem(path: str | Path, what: str, exc: BaseException) -> str:
+    """Why `torch.load(path, weights_only=True)` failed with `exc`, for a user: a damaged file, or one
+    holding Python objects besides tensors (torch's own message advises loading it unsafely: not quoted)."""
+    import pickle
+    import zipfile
+
+    path = Path(path)
+    try:
+        size = f"{path.stat().st_size} bytes"
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as os_exc:
+        return f"{what} unreadable ({os_exc.strerror or type(os_exc).__name__})"
+    if is_zip and isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in str(exc):
+        return (f"refused to load {what}: it holds Python objects besides tensors, and loading those could run "
+                "code (dishctl writes and reads tensor-only files); it was not made by dishctl or has been altered")
+    return (f"{what} is corrupt or truncated (not a readable torch file, {size}); "
+            "`dishctl artifacts verify` compares it with its manifest; rerun the stage that made it")
 
 
 def check_h5_schema(h5file: Any, kind: str, supported: int, source: str) -> int:

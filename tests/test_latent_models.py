@@ -171,7 +171,7 @@ def test_deterministic_step_and_noise_scaling():
 def test_corrupt_or_foreign_model_files_are_refused(tmp_path):
     p = tmp_path / "bad.pt"
     p.write_bytes(b"garbage")
-    with pytest.raises(ArtifactError, match="not a tensor-only model file"):
+    with pytest.raises(ArtifactError, match="internal-model file is corrupt or truncated"):
         load_model(p)
     torch.save({"format": "something-else"}, p)
     with pytest.raises(SchemaError, match="not a dishctl internal-model file"):

@@ -18,6 +18,7 @@ import torch
 from typer.testing import CliRunner
 
 from dishctl.cli import app
+from dishctl.errors import ArtifactError
 from dishctl.rl.config import ToyEnvConfig
 from dishctl.rl.envs import EnvSpec
 from dishctl.rl.sampler import LocalSampler, WorkerArgs, WorkerFailure
@@ -67,6 +68,10 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str, int]]:
         (["fit-latent", *s], "dishctl collect-rollouts --run smoke --iter 1", 2),
         (["navigate", *s, "--map", "nope"], "nope", 2),
         (["artifacts", "show", "x/iter-1/imitate", *root], "not found", 2),
+        (["imitate", *s, "--iter", "abc"], "Invalid value for '--iter'", 2),  # typer's own, in our one line
+        (["artifacts", "ls", "--bogus", *root], "No such option: --bogus", 2),
+        (["imitate", *s, "--run", "smoke", "--set", "run=other"], "--set run=other: set run with --run other", 2),
+        (["pipeline", *s, "--set", "artifact_root=/elsewhere"], "set artifact_root with --artifacts /elsewhere", 2),
     ] + ([(["fit-latent", *s, "--device", "cuda"], "--device cuda", 2)] if not torch.cuda.is_available() else [])
 
 
@@ -305,3 +310,87 @@ def test_a_collection_that_gives_no_windows_is_refused_in_one_line(tmp_path):
     lines = _lines(result)
     assert result.exit_code == 2 and len(lines) == 1 and "gave 0 windows" in lines[0], result.output
     assert not (tmp_path / "a" / "s" / "iter-1" / "collect-rollouts").exists()  # nothing finished
+
+
+# ---------------------------------------------------------------------- issue 41's last rough edges
+def test_usage_error_is_one_red_line_not_a_box():
+    res = subprocess.run([sys.executable, "-m", "dishctl.cli", "collect-rollouts", "--iter", "abc"], capture_output=True,
+                         text=True, cwd=REPO, timeout=60)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: Invalid value for '--iter'"), res.stderr
+    assert "--help" in lines[0] and not res.stdout and "╭" not in res.stderr
+
+
+def test_second_pipeline_on_a_run_says_who_holds_it(tmp_path):
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from dishctl.store import ArtifactStore\n"
+         "with ArtifactStore(sys.argv[1]).run_lock('smoke'):\n    print('locked', flush=True); time.sleep(60)",
+         str(tmp_path)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        t0 = time.perf_counter()
+        res = runner.invoke(app, ["pipeline", "--config", SMOKE, "--artifacts", str(tmp_path)])
+        lines = _lines(res)
+        assert res.exit_code == 2 and len(lines) == 1, res.output
+        assert f"run 'smoke' is in use by another dishctl process (pid {holder.pid} on " in lines[0]
+        assert ", since 20" in lines[0] and time.perf_counter() - t0 < 30
+        assert not (tmp_path / "smoke").exists()  # nothing ran
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_run_lock_waits_for_the_holder_then_is_taken(tmp_path):
+    import threading
+
+    store = ArtifactStore(tmp_path)
+    with pytest.raises(ArtifactError, match="is in use"), store.run_lock("r"), ArtifactStore(tmp_path).run_lock("r"):
+        pass
+    released = threading.Event()
+
+    def hold() -> None:
+        with store.run_lock("r"):
+            released.wait(0.5)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    time.sleep(0.1)
+    with ArtifactStore(tmp_path, lock_wait_s=20).run_lock("r"):  # waits out the holder's 0.5 s
+        pass
+    t.join()
+    with store.run_lock("other"), store.run_lock("r"):  # runs do not share a lock
+        pass
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects"])
+def test_corrupt_checkpoint_is_named_in_our_words(tmp_path, damage):
+    from dishctl.latent.io import load_model
+    from dishctl.rl.checkpoint import load_checkpoint
+    from dishctl.store import load_torch
+
+    p = tmp_path / "latest.pt"
+    torch.save({"w": torch.ones(1000)}, p)
+    if damage == "truncated":
+        p.write_bytes(p.read_bytes()[:2000])
+    elif damage == "garbage":
+        p.write_bytes(os.urandom(3000))
+    else:
+        torch.save({"f": print}, p)
+    want = "holds Python objects besides tensors" if damage == "objects" else "is corrupt or truncated"
+    for load in (load_checkpoint, load_model, lambda q: load_torch(q, "checkpoint")):
+        with pytest.raises(ArtifactError) as exc:
+            load(p)
+        msg = str(exc.value)
+        assert str(p) in msg and want in msg and "\n" not in msg, msg
+        assert "weights_only" not in msg and "PyTorch" not in msg and "trust" not in msg, msg
+
+
+def test_play_on_a_corrupt_policy_checkpoint_is_one_line(tmp_path):
+    store = ArtifactStore(tmp_path)
+    with store.writer(ArtifactKey("smoke", 1, "imitate"), {"x": 1}) as w:
+        (w.dir / "latest.pt").write_bytes(os.urandom(4096))  # damaged before its manifest: the digest matches
+    res = runner.invoke(app, ["play", "--policy", "smoke/iter-1/imitate", "--episodes", "1", "--seconds", "0.1",
+                              "--artifacts", str(tmp_path)])
+    lines = _lines(res)
+    assert res.exit_code == 2 and len(lines) == 1 and "latest.pt" in lines[0], res.output
+    assert "is corrupt or truncated" in lines[0] and "weights_only" not in res.output

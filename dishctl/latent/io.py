@@ -12,7 +12,6 @@ Layout (loaded with `torch.load(weights_only=True)`, so loading never runs code)
 from __future__ import annotations
 
 import json
-import pickle
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -21,6 +20,7 @@ import torch
 
 from dishctl.errors import ArtifactError, SchemaError
 from dishctl.registry import MODELS
+from dishctl.store import load_torch
 
 if TYPE_CHECKING:
     from dishctl.latent.base import InternalModel
@@ -98,11 +98,7 @@ def read_payload(path: str | Path, expect_kind: str | None = None) -> dict[str, 
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"{path}: model file not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ArtifactError(f"{path}: not a tensor-only model file ({first[:160]})") from None
+    payload = load_torch(path, "internal-model file")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise SchemaError(f"{path}: not a dishctl internal-model file (format {payload.get('format') if isinstance(payload, dict) else None!r})")
     if payload.get("version") != VERSION:

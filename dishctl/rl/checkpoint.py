@@ -21,6 +21,7 @@ import torch
 from dishctl.errors import ArtifactError, SchemaError
 from dishctl.rl.envs import EnvFacts
 from dishctl.rl.networks import Actor, Normalizer
+from dishctl.store import load_torch
 
 FORMAT = "dishctl.imitate.checkpoint"
 VERSION = 1
@@ -52,10 +53,7 @@ def load_checkpoint(path: str | Path) -> dict:
         path = path / LATEST
     if not path.is_file():
         raise ArtifactError(f"imitate checkpoint {path}: no such file")
-    try:
-        d = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001  (corrupt or foreign file)
-        raise ArtifactError(f"imitate checkpoint {path}: unreadable ({type(exc).__name__}: {exc})") from exc
+    d = load_torch(path, "imitate checkpoint")
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise ArtifactError(f"imitate checkpoint {path}: not a dishctl imitate checkpoint")
     if int(d.get("version", -1)) > VERSION:

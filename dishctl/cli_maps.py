@@ -55,7 +55,8 @@ def generate(
             gen = mapgen.generate(kind, level, seed + i, walker, attempts, density=density, gap=gap, depth=depth, mouth=mouth)
             path = mapgen.write(gen, out_dir, force=force)
             f = gen.feasibility
-            out.print(f"wrote {path}: {len(gen.spec.obstacles)} obstacles, route {f.route_length:.1f} m for the walker"
+            n = len(gen.spec.obstacles)
+            out.print(f"wrote {path}: {n} obstacle{'' if n == 1 else 's'}, route {f.route_length:.1f} m for the walker"
                       + (f" (draw {gen.attempts})" if gen.attempts > 1 else ""), highlight=False, soft_wrap=True)
 
     _guard(go)

@@ -101,6 +101,8 @@ def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
     write_report(report, w.dir, world, plots=fc.plots, title=title)
     w.metrics.update(manifest_metrics(report))
     lines: list[Any] = [follow_table(w.metrics, title)]
+    at = "its times" if report.speed is None else f"{report.speed:.2f} m/s ({report.speed_source})"
+    lines.append(f"reference: {spec.name}, {report.duration:.1f} s at {at}; pace = walked length / the reference's")
     lines += [f"warning: {x}" for x in report.warnings]
     if fc.plots:
         lines.append(f"plot: {w.final / 'follow.png'}")
@@ -115,16 +117,14 @@ def follow_table(m: dict, title: str):
     """The Comp1 metrics of one path as a rich table (F: on the executed path of a run that fell)."""
     from rich.table import Table
 
-    t = Table(title=f"{title}: RMS in metres, mean over {m.get('episodes')} episodes (F = fell)")
-    cols = [("ref_true", "||ref-true||"), ("ref_cross", "cross-track"), ("speed", "pace / ref's"),
-            ("plan_ref", "||plan-ref||"), ("plan_true", "||plan-true||"), ("recon", "recon")]
+    t = Table(title=f"{title}: RMS in metres over {m.get('episodes')} episodes (F = fell)")
+    cols = [("ref_true", "ref-true"), ("ref_cross", "cross-track"), ("speed", "pace"), ("plan_ref", "plan-ref"),
+            ("plan_true", "plan-true"), ("recon", "recon")]
     for _, label in cols:
         t.add_column(label, justify="right", no_wrap=True)
-    t.add_column("falls", justify="right")
-    t.add_column("ref speed", justify="right", no_wrap=True)
-    cells = ["F" if m.get(k) is None and m.get("falls") else ("nan" if m.get(k) is None else f"{m[k]:.4f}") for k, _ in cols]
-    speed = "times" if m.get("ref_speed") is None else f"{m['ref_speed']:.2f} m/s ({m.get('speed_source')})"
-    t.add_row(*cells, f"{m.get('falls')}/{m.get('episodes')}", speed)
+    t.add_column("falls", justify="right", no_wrap=True)
+    cells = ["F" if m.get(k) is None and m.get("falls") else ("nan" if m.get(k) is None else f"{m[k]:.3f}") for k, _ in cols]
+    t.add_row(*cells, f"{m.get('falls')}/{m.get('episodes')}")
     return t
 
 

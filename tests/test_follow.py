@@ -170,3 +170,20 @@ def test_follow_stage_end_to_end_on_the_smoke_profile(tmp_path):
         assert m["ref_true"] is None and m["falls"] == 1  # F, as in Comp1
     assert follow_stage.run(cfg, store, path="s_curve", policy=POLICY).up_to_date
     assert follow_stage.run(cfg, store, path=str(ROOT / "configs/paths/s_curve.yaml"), policy=POLICY).up_to_date
+
+
+def test_follow_in_a_map_runs_among_its_obstacles(tmp_path):
+    store = ArtifactStore(tmp_path / "a")
+    put_dish(store)
+    world = tmp_path / "room.yaml"
+    world.write_text("name: room\nbounds: {x_min: -4, x_max: 6, y_min: -3, y_max: 3}\nstart: {x: 1, y: 1}\n"
+                     "goal: {x: 5, y: 1}\nbody_radius: 0.45\nobstacles:\n  - {type: cylinder, center: [3, -1.5], radius: 0.4}\n")
+    line = tmp_path / "line.csv"
+    line.write_text("x,y\n1,1\n5,1\n")
+    cfg = smoke(tmp_path, "follow.episodes=1", "follow.episode_s=1.0", "follow.speed=0.8", "seed=1")
+    art = follow_stage.run(cfg, store, path=str(line), map_name=str(world), policy=POLICY).artifact
+    assert art.id == "t/iter-1/follow-line-room-dish"
+    m = art.metrics
+    assert m["speed_source"] == "config" and m["ref_speed"] == 0.8 and m["collisions"] == 0
+    ep = json.loads((art.path / "metrics.json").read_text())["episodes"][0]
+    assert ep["n_plans"] >= 1

@@ -48,7 +48,7 @@ class FollowReport:
     episodes: list[EpisodeMetrics]
     results: list[EpisodeResult]
     speed: float | None  # the reference's speed [m/s] (None: a path with times)
-    speed_source: str  # 'times', 'config', 'file' or 'measured'
+    speed_source: str  # 'times', 'config', 'file', 'measured' or 'walker.speed' (the walker fell while measured)
     walker_speed: float | None  # measured pace [m/s] (None where not measured)
     duration: float
     collisions: list[int] = field(default_factory=list)
@@ -119,6 +119,7 @@ def humanoid_path_following(
                             f"walker.speed {cfg.walker.speed} m/s")
     if source == "measured":
         speed = walker_speed if walker_speed is not None else cfg.walker.speed
+        source = "measured" if walker_speed is not None else "walker.speed"
     elif speed is not None and walker_speed is not None:
         w = pace_warning(speed, walker_speed, spec.name)
         warnings += [w] if w else []

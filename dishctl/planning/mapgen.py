@@ -3,7 +3,7 @@
 Two kinds, each at three named difficulty levels (`LEVELS`) or with its parameters given:
 
     clutter   cylinders and rotated boxes between start and goal: `density` obstacles per m^2 of the
-              field between them, every two at least `gap` metres apart (surface to surface, by their
+              field between them (7 m x 6 m), every two at least `gap` metres apart (surface to surface, by their
               bounding circles, so the true gaps are at least that wide)
     trap      the bug trap (configs/maps/bugtrap.yaml) drawn at random: a U of thin walls around the
               start, closed toward the goal, arms `depth` metres long with `mouth` metres of clear width
@@ -44,8 +44,8 @@ LEVEL_NAMES: tuple[str, ...] = ("easy", "medium", "hard")
 #: heading on the way out; the body needs 0.9 m; the shipped bug trap is 3.5 m deep, 2.0 m wide).
 #: None is wide enough to turn round in: a U-turn at the left radius 0.85 m needs 2 x 0.85 + 2 x 0.45 = 2.6 m.
 LEVELS: dict[str, dict[str, dict[str, float]]] = {
-    "clutter": {"easy": {"density": 0.10, "gap": 2.0}, "medium": {"density": 0.16, "gap": 1.6},
-                "hard": {"density": 0.22, "gap": 1.25}},
+    "clutter": {"easy": {"density": 0.12, "gap": 2.0}, "medium": {"density": 0.19, "gap": 1.5},
+                "hard": {"density": 0.24, "gap": 1.2}},
     "trap": {"easy": {"depth": 2.0, "mouth": 2.4}, "medium": {"depth": 3.0, "mouth": 2.1},
              "hard": {"depth": 4.0, "mouth": 1.8}},
 }
@@ -170,9 +170,10 @@ def level_params(kind: str, level: str | None, **given: float | None) -> dict[st
 
 
 def _clutter(rng: np.random.Generator, density: float, gap: float, walker: WalkerLimits) -> dict[str, Any]:
-    """A clutter field: start (0, 0) facing +X, goal 10 m ahead, obstacles in x [1.5, 8.5], y [-4, 4]."""
+    """A clutter field: start (0, 0) facing +X, goal 10 m ahead, obstacles in x [1.5, 8.5], y [-3, 3]
+    (a band round the straight line, in a 10 m wide arena: the way round the field is long)."""
     goal = (10.0, float(np.round(rng.uniform(-1.5, 1.5), 2)))
-    field = (1.5, 8.5, -4.0, 4.0)
+    field = (1.5, 8.5, -3.0, 3.0)
     n = int(round(density * (field[1] - field[0]) * (field[3] - field[2])))
     keep_out = walker.body_radius + 0.6  # room round the start and the goal
     placed: list[tuple[float, float, float]] = []  # (x, y, bounding radius)

@@ -13,25 +13,20 @@ A policy is any callable `policy(s (197,), h (n_h,)) -> a (36,)`.
 Episode i gets its own seed from (seed, i), so a collection is reproducible whatever the number of
 workers; episodes are written in index order. Memory holds at most a few episodes per worker.
 
-Workers (`_EpisodePool`): an exception inside an episode (a bad policy name, a corrupt checkpoint)
-is raised in the parent once, never retried: a restart cannot fix it. A worker that dies (killed,
-out of memory, a crash in C) or stays silent past the job timeout is replaced and its episode
-retried once on the fresh worker, the same episode from the same seed; an episode that loses its
-worker twice stops the collection with one line. Nothing waits without a bound.
+Workers (`dishctl.pool.SeededPool`): an exception inside an episode (a bad policy name, a corrupt
+checkpoint) is raised in the parent once, never retried: a restart cannot fix it. A worker that dies
+(killed, out of memory, a crash in C) or stays silent past the job timeout is replaced and its
+episode retried once on the fresh worker, the same episode from the same seed; an episode that
+loses its worker twice stops the collection with one line. Nothing waits without a bound.
 """
 
 from __future__ import annotations
 
 import importlib
-import multiprocessing as mp
-import signal
 import time
-import traceback
-from collections import deque
 from dataclasses import asdict, dataclass, field
-from multiprocessing.connection import wait
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
@@ -39,6 +34,7 @@ from dishctl.errors import ConfigError, DataError, DishError
 from dishctl.latent.commands import nearest_task, sample_schedule
 from dishctl.latent.config import CollectConfig
 from dishctl.latent.rollouts import EpisodeData, RolloutWriter
+from dishctl.pool import SeededPool
 from dishctl.registry import DEEPMIMIC_PREFIX, POLICY_SOURCES, is_deepmimic
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -111,209 +107,35 @@ def run_episode(env: Any, policy: PolicyFn, h: np.ndarray, seed: int, task_h: li
 
 
 # ------------------------------------------------------------------ worker side
-_W: dict[str, Any] = {}
+class _CollectWorker:
+    """What one worker (or the calling process, with one worker) builds once: the env and the policy."""
 
+    def __init__(self, env_config: dict, policy: PolicySpec):
+        import torch
 
-def _worker_init(env_config: dict, policy: PolicySpec) -> None:
-    import torch
+        from dishctl.sim.env import HumanoidImitationEnv
 
-    from dishctl.sim.env import HumanoidImitationEnv
-
-    torch.set_num_threads(1)  # one core per worker: parallelism comes from the processes
-    try:
-        _W["env"] = HumanoidImitationEnv(env_config)
-        _W["policy"] = build_policy(policy)
-    except Exception as exc:  # noqa: BLE001
-        # A Pool restarts a worker whose initializer raises, forever; an error no restart can fix
-        # (a bad policy name, a corrupt checkpoint) is kept and raised by the first job instead,
-        # which hands it to the parent once.
-        _W["init_error"] = exc if isinstance(exc, DishError) else DataError(
-            f"collect worker: cannot build the env or the policy {policy.ref!r}: {type(exc).__name__}: {exc}")
-    _W["task_h"] = env_config.get("task_h")
-
-
-def _worker_job(job: tuple[int, int, np.ndarray, int]) -> tuple[int, EpisodeData]:
-    if "init_error" in _W:
-        raise _W["init_error"]
-    i, seed, h, schedule = job
-    return i, run_episode(_W["env"], _W["policy"], h, seed, _W["task_h"], schedule)
-
-
-def _worker_main(conn: Any, env_config: dict, policy: PolicySpec) -> None:
-    """Loop of one pool worker: say ('ready',) once built, then receive a job (None: stop) and send
-    ('ok', (i, episode)) or ('error', i, exception, traceback)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it ends its workers
-    _worker_init(env_config, policy)
-    conn.send(("ready",))
-    while True:
+        torch.set_num_threads(1)  # one core per worker: parallelism comes from the processes
+        self.env: Any = None
         try:
-            job = conn.recv()
-        except (EOFError, OSError):
-            break
-        if job is None:
-            break
-        try:
-            msg: tuple = ("ok", _worker_job(job))
-        except Exception as exc:  # noqa: BLE001  (raised by the parent, once)
-            msg = ("error", job[0], exc, traceback.format_exc())
-        try:
-            conn.send(msg)
-        except Exception as exc:  # noqa: BLE001  (an exception that does not pickle: send its text)
-            conn.send(("error", job[0], DataError(f"collect worker: {type(exc).__name__}: {exc}"), ""))
-    if _W.get("env") is not None:
-        _W["env"].close()
-
-
-def _exit_reason(code: int | None) -> str:
-    if code is None:
-        return "still running"
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exited with code {code}"
-
-
-class _EpisodePool:
-    """`n` spawned worker processes running `_worker_job`; `run(jobs)` yields (i, episode) in index
-    order. See the module docstring for what happens when a worker raises, dies or hangs."""
-
-    START_TIMEOUT_S = 300.0  # importing torch and building the env on a loaded machine: at least this
-
-    def __init__(self, n: int, env_config: dict, policy: PolicySpec, timeout_s: float):
-        self.ctx = mp.get_context("spawn")
-        self.env_config, self.policy, self.timeout_s = env_config, policy, timeout_s
-        self.restarts = 0
-        self.workers: list[dict[str, Any]] = [self._start() for _ in range(n)]
-
-    def _start(self) -> dict[str, Any]:
-        parent, child = self.ctx.Pipe()
-        p = self.ctx.Process(target=_worker_main, args=(child, self.env_config, self.policy), daemon=True,
-                             name="dishctl-collect")
-        p.start()
-        child.close()
-        return {"proc": p, "conn": parent, "job": None, "since": 0.0, "ready": False}
-
-    def _kill(self, w: dict[str, Any]) -> None:
-        if w["proc"].is_alive():
-            w["proc"].kill()
-        w["proc"].join(5)
-        w["conn"].close()
-
-    def run(self, jobs: Iterable[tuple[int, int, np.ndarray, int]]) -> Iterator[tuple[int, EpisodeData]]:
-        """(i, episode) for every job, in index order, as the workers finish them."""
-        todo = iter(jobs)
-        retry: deque[tuple[int, int, np.ndarray, int]] = deque()
-        lost: dict[int, str] = {}  # episode -> how its first worker died
-        ready: dict[int, EpisodeData] = {}
-        next_i, exhausted = 0, False
-        window = 2 * len(self.workers)  # episodes held out of order at most
-        while True:
-            exhausted = self._assign_idle(todo, retry, exhausted, next_i + window)
-            busy = [w for w in self.workers if w["job"] is not None]
-            if not busy:
-                return
-            wait([x for w in busy for x in (w["conn"], w["proc"].sentinel)], timeout=1.0)
-            for w in busy:
-                self._receive(w, ready, lost, retry)
-            while next_i in ready:
-                yield next_i, ready.pop(next_i)
-                next_i += 1
-
-    def _assign_idle(self, todo: Iterator[tuple[int, int, np.ndarray, int]], retry: deque, exhausted: bool,
-                     limit: int) -> bool:
-        """Give every idle worker a job (see `_assign`); whether `todo` is now exhausted."""
-        for w in self.workers:
-            if w["job"] is None:
-                exhausted = self._assign(w, todo, retry, exhausted, limit)
-        return exhausted
-
-    def _assign(self, w: dict[str, Any], todo: Iterator[tuple[int, int, np.ndarray, int]], retry: deque,
-                exhausted: bool, limit: int) -> bool:
-        """Send an idle worker the next job below episode `limit` (a retry first); whether `todo` is now exhausted."""
-        if not w["proc"].is_alive():  # died between episodes: nothing lost, a fresh one takes its place
-            self._kill(w)
-            self.restarts += 1
-            w.update(self._start())
-        job = retry.popleft() if retry else None
-        if job is None and not exhausted:
-            job = next(todo, None)
-            exhausted = job is None
-        if job is None or job[0] >= limit:
-            if job is not None:
-                retry.appendleft(job)
-            return exhausted
-        w["job"], w["since"] = job, time.monotonic()
-        try:
-            w["conn"].send(job)
-        except OSError:
-            pass  # it died just now: found below, and the episode retried
-        return exhausted
-
-    def _receive(self, w: dict[str, Any], ready: dict[int, EpisodeData], lost: dict[int, str], retry: deque) -> None:
-        """Act on a busy worker's message: started, an episode done (into `ready`), or its exception (raised);
-        without one, replace the worker if it died or timed out."""
-        msg = self._poll(w)
-        if msg is not None and msg[0] == "ready":
-            w["since"], w["ready"] = time.monotonic(), True  # its episode's time starts now
-        elif msg is not None and msg[0] == "ok":
-            i, ep = msg[1]
-            ready[i] = ep
-            w["job"] = None
-        elif msg is not None:  # deterministic: the same would happen on any worker
-            raise self._worker_error(w, msg)
-        else:
-            self._replace_if_lost(w, lost, retry)
-
-    @staticmethod
-    def _poll(w: dict[str, Any]) -> tuple | None:
-        """The worker's next message, or None if it has none (or its pipe is closed)."""
-        try:
-            return w["conn"].recv() if w["conn"].poll() else None
-        except (EOFError, OSError):
-            return None
-
-    @staticmethod
-    def _worker_error(w: dict[str, Any], msg: tuple) -> BaseException:
-        """The exception a worker sent, noted with the worker's pid and traceback."""
-        exc = msg[2]
-        if msg[3] and hasattr(exc, "add_note"):
-            exc.add_note(f"in collect worker pid {w['proc'].pid}:\n{msg[3]}")
-        return exc
-
-    def _replace_if_lost(self, w: dict[str, Any], lost: dict[int, str], retry: deque) -> None:
-        """Replace a silent busy worker that died or ran past its time limit (longer before it is ready)."""
-        limit = self.timeout_s if w["ready"] else max(self.timeout_s, self.START_TIMEOUT_S)
-        if not w["proc"].is_alive():
-            self._replace(w, _exit_reason(w["proc"].exitcode), lost, retry)
-        elif time.monotonic() - w["since"] > limit:
-            self._replace(w, f"no answer within {limit:.0f} s" if w["ready"] else
-                          f"not started within {limit:.0f} s", lost, retry)
-
-    def _replace(self, w: dict[str, Any], why: str, lost: dict[int, str], retry: deque) -> None:
-        job = w["job"]
-        i = job[0]
-        self._kill(w)
-        if i in lost:
-            raise DataError(f"collect-rollouts: episode {i} (seed {job[1]}) lost its worker twice ({lost[i]}, then "
-                            f"{why}); stopped, nothing was written (--verbose shows the workers' own output)")
-        lost[i] = why
-        self.restarts += 1
-        retry.appendleft(job)
-        w.update(self._start(), job=None)
+            self.env = HumanoidImitationEnv(env_config)
+            self.policy = build_policy(policy)
+        except Exception as exc:  # noqa: BLE001  (raised by the first episode, in the parent, once)
+            self.close()
+            if isinstance(exc, DishError):
+                raise
+            raise DataError(f"collect worker: cannot build the env or the policy {policy.ref!r}: "
+                            f"{type(exc).__name__}: {exc}") from exc
+        self.task_h = env_config.get("task_h")
 
     def close(self) -> None:
-        for w in self.workers:
-            try:
-                if w["proc"].is_alive() and w["job"] is None:
-                    w["conn"].send(None)
-            except (OSError, ValueError):
-                pass
-        for w in self.workers:
-            if w["job"] is None:
-                w["proc"].join(5)
-            self._kill(w)
+        if self.env is not None:
+            self.env.close()
+
+
+def _collect_job(w: _CollectWorker, job: tuple[int, int, np.ndarray, int]) -> EpisodeData:
+    _, seed, h, schedule = job
+    return run_episode(w.env, w.policy, h, seed, w.task_h, schedule)
 
 
 def _jobs(cfg: CollectConfig, seed: int, control_dt: float, n_h: int):
@@ -355,31 +177,17 @@ def collect(path: str | Path, cfg: CollectConfig, policy: PolicySpec, env_config
     steps = falls = 0
     jobs = _jobs(cfg, seed, control_dt, env_cfg.n_h)
     timeout_s = job_timeout_s if job_timeout_s is not None else max(600.0, 30.0 * cfg.episode_seconds)
-    with writer:
-        if cfg.workers == 1:
-            _worker_init(env_dict, policy)
-            results: Iterator[tuple[int, EpisodeData]] = (_worker_job(j) for j in jobs)
-            pool = None
-        else:
-            pool = _EpisodePool(cfg.workers, env_dict, policy, timeout_s)
-            results = pool.run(jobs)  # in index order
-        try:
-            for done, (i, ep) in enumerate(results, start=1):
-                if not (np.isfinite(ep.x).all() and np.isfinite(ep.a).all()):
-                    raise DataError(f"episode {i}: the policy or simulation produced NaN/inf")
-                writer.append(ep)
-                steps += len(ep)
-                falls += int(ep.fell)
-                if progress is not None:
-                    restarts = {"restarts": pool.restarts} if pool is not None and pool.restarts else {}
-                    progress(done, cfg.episodes, "collect-rollouts", falls=falls,
-                             steps_per_s=steps / max(time.perf_counter() - t0, 1e-9), **restarts)
-        finally:
-            if pool is not None:
-                pool.close()
-            else:
-                if _W.get("env") is not None:
-                    _W["env"].close()
-                _W.clear()
+    with writer, SeededPool(cfg.workers, _CollectWorker, (env_dict, policy), _collect_job, timeout_s=timeout_s,
+                            label="collect-rollouts") as pool:
+        for done, (i, ep) in enumerate(pool.run(jobs), start=1):  # in index order
+            if not (np.isfinite(ep.x).all() and np.isfinite(ep.a).all()):
+                raise DataError(f"episode {i}: the policy or simulation produced NaN/inf")
+            writer.append(ep)
+            steps += len(ep)
+            falls += int(ep.fell)
+            if progress is not None:
+                restarts = {"restarts": pool.restarts} if pool.restarts else {}
+                progress(done, cfg.episodes, "collect-rollouts", falls=falls,
+                         steps_per_s=steps / max(time.perf_counter() - t0, 1e-9), **restarts)
     return {**writer.summary, "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9),
-            "wall_s": time.perf_counter() - t0, "worker_restarts": pool.restarts if pool is not None else 0}
+            "wall_s": time.perf_counter() - t0, "worker_restarts": pool.restarts}

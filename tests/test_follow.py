@@ -187,3 +187,11 @@ def test_follow_in_a_map_runs_among_its_obstacles(tmp_path):
     assert m["speed_source"] == "config" and m["ref_speed"] == 0.8 and m["collisions"] == 0
     ep = json.loads((art.path / "metrics.json").read_text())["episodes"][0]
     assert ep["n_plans"] >= 1
+
+
+def test_a_reference_faster_than_the_walker_is_warned():
+    from dishctl.planning.paths import pace_warning
+
+    assert pace_warning(0.8, 0.82, "p") is None
+    w = pace_warning(1.6, 0.8, "p.csv")
+    assert w is not None and "p.csv: the reference runs at 1.60 m/s, the walker at 0.80 m/s" in w and "behind" in w

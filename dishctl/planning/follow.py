@@ -111,17 +111,18 @@ def humanoid_path_following(
     from dishctl.planning.scene import HumanoidPlant, attach_map
 
     speed, source = reference_speed(spec, cfg)
-    walker_speed, warnings = None, []
-    if source in ("measured", "config", "file"):
-        walker_speed = measure_speed(env, policy, cfg.speed_probe_s, cfg.seed)
-        if walker_speed is None:
-            warnings.append(f"{spec.name}: the walker fell while its pace was measured; the reference runs at "
-                            f"walker.speed {cfg.walker.speed} m/s")
+    warnings: list[str] = []
+    walker_speed = measure_speed(env, policy, cfg.speed_probe_s, cfg.seed)
+    if walker_speed is None:
+        warnings.append(f"{spec.name}: the walker fell while its pace was measured"
+                        + (f"; the reference runs at walker.speed {cfg.walker.speed} m/s" if source == "measured" else ""))
     if source == "measured":
         speed = walker_speed if walker_speed is not None else cfg.walker.speed
         source = "measured" if walker_speed is not None else "walker.speed"
-    elif speed is not None and walker_speed is not None:
-        w = pace_warning(speed, walker_speed, spec.name)
+    elif walker_speed is not None:  # a speed or times the user gave: warn where the walker walks another pace
+        times = spec.times or [0.0, 1.0]  # (source 'times' when speed is None)
+        mean = speed if speed is not None else spec.length / (times[-1] - times[0])
+        w = pace_warning(mean, walker_speed, spec.name)
         warnings += [w] if w else []
     ref, duration = reference(spec, speed, REF_DT)
     ev = ev.model_copy(update={"episode_s": cfg.episode_s or duration})

@@ -11,7 +11,8 @@ $(BIN)/dishctl: pyproject.toml constraints.txt
 	# torch first, pinned to the CPU build on disk, so the open range in pyproject.toml
 	# never pulls a CUDA build of several GB.
 	$(BIN)/pip install -q -c constraints.txt torch==2.13.0
-	$(BIN)/pip install -q -c constraints.txt -e '.[dev]'
+	# the ray extra (~30-40 s, 240 MB) so CI runs the Ray sampler's tests instead of skipping them
+	$(BIN)/pip install -q -c constraints.txt -e '.[dev,ray]'
 	touch $(BIN)/dishctl
 
 install: $(BIN)/dishctl

@@ -124,7 +124,7 @@ def test_worker_error_is_reported_not_hidden():
 
 
 def test_ray_backend_matches_inline_and_replaces_dead_actors():
-    ray = pytest.importorskip("ray")
+    import ray  # the ray extra is part of `make install`: CI runs this on a local Ray, never skips it
     spec = EnvSpec("toy", ToyEnvConfig(episode_steps=30).model_dump())
     p = _params()
     inline = InlineSampler(_args(spec))

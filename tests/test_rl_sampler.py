@@ -137,6 +137,10 @@ def test_ray_backend_matches_inline_and_replaces_dead_actors():
         ray.kill(s.actors[0])  # a dead Ray actor is replaced too
         c = s.sample(p, 40)
         assert s.restarts == 1 and [seg.restart for seg in c] == [1, 0]
+        # the lost actor's segment is sampled again, by a replacement that is a fresh restart-1 worker
+        fresh = RolloutWorker(spec, 2, 0, 7, W, [0, 1, 2], restart=1)
+        fresh.reseed(3)
+        _assert_same([c[0]], [fresh.sample(p, 40)])
         s.close()
     finally:
         ray.shutdown()

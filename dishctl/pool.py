@@ -22,6 +22,7 @@ Used by collect-rollouts (`dishctl.latent.collect`), evaluate and navigate (`dis
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 import traceback
@@ -85,6 +86,15 @@ def _worker_main(conn: Any, setup: Setup, setup_args: tuple, job_fn: JobFn, labe
         except Exception as exc:  # noqa: BLE001  (an exception that does not pickle: send its text)
             conn.send(("error", job[0], DataError(f"{label} worker: {type(exc).__name__}: {exc}"), ""))
     _close(state)
+
+
+def core_count() -> int:
+    """The cores this process may run on (its CPU affinity, which a container or `taskset` narrows;
+    `os.cpu_count()` where there is none): the default number of workers."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 def exit_reason(code: int | None) -> str:

@@ -25,15 +25,20 @@ def policy_need(run: str, iteration: int, policy: str | None, *, optional: bool 
     return Need(f"policy@{iteration}", policy or ArtifactKey(run, iteration, "imitate"), "imitate", optional=optional)
 
 
-def policy_act(policy: str | None, art: Artifact | None) -> Any:
-    """The policy function act(s, h) -> a of a resolved policy option (its imitate artifact, or the
-    DeepMimic policy it names)."""
-    from dishctl.rl.playback import load_policy
-
+def policy_ref(policy: str | None, art: Artifact | None) -> str:
+    """What `dishctl.rl.playback.load_policy` reads for a resolved policy option: its imitate
+    artifact's checkpoint file, or the DeepMimic policy it names."""
     if art is None:
         assert policy is not None
-        return load_policy(policy)
-    return load_policy(str(art.file(CHECKPOINT_FILE)))
+        return policy
+    return str(art.file(CHECKPOINT_FILE))
+
+
+def policy_act(policy: str | None, art: Artifact | None) -> Any:
+    """The policy function act(s, h) -> a of a resolved policy option (`policy_ref`)."""
+    from dishctl.rl.playback import load_policy
+
+    return load_policy(policy_ref(policy, art))
 
 
 def model_file(art: Artifact) -> Path:
@@ -69,12 +74,17 @@ def check_model_features(cfg: RunConfig, model: Any, what: str) -> Any:
     return model
 
 
+def env_config(cfg: RunConfig, seconds: float) -> Any:
+    """The run's EnvConfig, with episodes of at least `seconds` + 1 s."""
+    from dishctl.configio import override
+
+    return override(cfg.env, {"episode_seconds": max(float(cfg.env.episode_seconds), seconds + 1.0)})
+
+
 def make_env(cfg: RunConfig, seconds: float) -> Any:
     """The humanoid env of the run, with episodes of at least `seconds` + 1 s."""
-    from dishctl.configio import override
     from dishctl.rl.playback import c_stdout_to_stderr
     from dishctl.sim.env import HumanoidImitationEnv
 
-    env_cfg = override(cfg.env, {"episode_seconds": max(float(cfg.env.episode_seconds), seconds + 1.0)})
     with c_stdout_to_stderr():
-        return HumanoidImitationEnv(env_cfg)
+        return HumanoidImitationEnv(env_config(cfg, seconds))

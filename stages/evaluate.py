@@ -20,7 +20,15 @@ from dishctl.configio import override
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
-from stages._inputs import check_model_features, load_internal_model, make_env, policy_act, policy_need
+from stages._inputs import (
+    check_model_features,
+    env_config,
+    load_internal_model,
+    model_file,
+    policy_act,
+    policy_need,
+    policy_ref,
+)
 
 
 def _iterations(cfg: RunConfig, iteration: int) -> list[int]:
@@ -54,12 +62,13 @@ def _prepare(ctx: Ctx) -> Prepared:
     cfg, l, policy = ctx.cfg, ctx.iteration, ctx.opts["policy"]
     ec = override(cfg.evaluate, {"seed": ctx.seed, "planner.device": ctx.device}, "evaluate")
     its = _iterations(cfg, l)
-    models, policies, skipped, inputs = {}, {}, {}, []
+    models, policies, files, refs, skipped, inputs = {}, {}, {}, {}, {}, []
     for it in its:
         p_art = ctx.found.get(f"policy@{it}")
         if p_art is None and (it != l or policy is None):
             skipped.update({row_label(k, it): f"no artifact {ArtifactKey(cfg.run, it, 'imitate').id}" for k in ec.models})
             continue
+        ref = policy_ref(policy if it == l else None, p_art)
         act = policy_act(policy if it == l else None, p_art)
         found = []
         for kind in ec.models:
@@ -69,13 +78,14 @@ def _prepare(ctx: Ctx) -> Prepared:
                 continue
             model = check_model_features(cfg, load_internal_model(art, kind, ctx.device), f"{art.id}")
             models[(kind, it)], policies[(kind, it)] = model, act
+            files[(kind, it)], refs[(kind, it)] = (str(model_file(art)), kind), ref
             found.append(art)
         if found:
             inputs += ([p_art] if p_art is not None else []) + found
     if not models:
         raise ArtifactError(f"evaluate: none of the models {ec.models} has a fit-latent artifact for "
                             f"{cfg.run}/iter-{its} ({'; '.join(skipped.values())})")
-    ctx.state.update(evaluate=ec, models=models, policies=policies, skipped=skipped)
+    ctx.state.update(evaluate=ec, models=models, policies=policies, model_files=files, policy_refs=refs, skipped=skipped)
     return Prepared({"evaluate": identity_dump(ec),
                      "env": env_identity(cfg),
                      "policy": policy, "iterations": its}, inputs)
@@ -87,18 +97,21 @@ def _reused(ctx: Ctx, art: Artifact) -> list[Any]:
 
 
 def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
-    import torch
-
-    from dishctl.planning.evaluate import EXTRA_METRICS, METRICS, TRUE_PATH_METRICS, humanoid_following, row_label, write_report
+    from dishctl.planning.evaluate import (
+        EXTRA_METRICS,
+        METRICS,
+        TRUE_PATH_METRICS,
+        humanoid_following_workers,
+        row_label,
+        write_report,
+    )
+    from dishctl.planning.workers import HumanoidSetup
 
     ec, skipped = ctx.state["evaluate"], ctx.state["skipped"]
-    torch.set_num_threads(ec.num_threads)
-    env = make_env(ctx.cfg, ec.episode_s + ec.lead_in_s)
-    try:
-        report = humanoid_following(ctx.state["models"], env, ctx.state["policies"], ec,
-                                    progress=lambda d, t, desc: ctx.progress(d, t, "evaluate", episode=desc))
-    finally:
-        env.close()
+    # each worker (or this process, with evaluate.workers = 1) builds the env, policies and models from their files
+    setup = HumanoidSetup(env_config(ctx.cfg, ec.episode_s + ec.lead_in_s).model_dump(mode="json"),
+                          ctx.state["model_files"], ctx.state["policy_refs"], ctx.device)
+    report = humanoid_following_workers(setup, ec, progress=lambda d, t, desc: ctx.progress(d, t, "evaluate", episode=desc))
     report.skipped.update(skipped)
     write_report(report, w.dir, plots=ec.plots)
     w.metrics.update(

@@ -20,7 +20,15 @@ from dishctl.planning.config import GOAL_DISTANCES, NavigateConfig
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS
 from dishctl.store import ArtifactKey, ArtifactStore, StageWriter
 from stages._common import Ctx, Need, Option, Opts, Prepared, Stage, StageResult, env_identity, no_progress, run_stage
-from stages._inputs import check_model_features, load_internal_model, make_env, policy_act, policy_need
+from stages._inputs import (
+    check_model_features,
+    env_config,
+    load_internal_model,
+    model_file,
+    policy_act,
+    policy_need,
+    policy_ref,
+)
 
 
 def _navigate_config(cfg: RunConfig, opts: Opts, seed: int | None = None, device: str | None = None) -> NavigateConfig:
@@ -67,7 +75,8 @@ def _prepare(ctx: Ctx) -> Prepared:
     p_art = ctx.found.get(f"policy@{ctx.iteration}")
     m_art = ctx.input("model")
     ctx.state.update(navigate=nc, map=spec, act=policy_act(ctx.opts["policy"], p_art),
-                     model=check_model_features(ctx.cfg, load_internal_model(m_art, nc.model, ctx.device), m_art.id))
+                     model=check_model_features(ctx.cfg, load_internal_model(m_art, nc.model, ctx.device), m_art.id),
+                     model_file=str(model_file(m_art)), policy_ref=policy_ref(ctx.opts["policy"], p_art))
     # the map is identified by what it resolves to (its name; its content is hashed below), not the
     # string typed: `--map bugtrap.yaml` and `--map bugtrap` are the same stage config
     return Prepared({"navigate": {**identity_dump(nc), "map": spec.name}, "map": spec.model_dump(mode="json"),
@@ -76,18 +85,15 @@ def _prepare(ctx: Ctx) -> Prepared:
 
 
 def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
-    import torch
-
-    from dishctl.planning.navigate import humanoid_navigation, summarise, write_report
+    from dishctl.planning.navigate import humanoid_navigation_workers, summarise, write_report
+    from dishctl.planning.workers import HumanoidSetup
 
     nc, spec = ctx.state["navigate"], ctx.state["map"]
-    torch.set_num_threads(nc.num_threads)
-    env = make_env(ctx.cfg, spec.time_limit)
-    try:
-        rows, results, frames = humanoid_navigation(ctx.state["model"], env, ctx.state["act"], spec, nc,
-                                                    video=nc.video, progress=lambda d, t, desc: ctx.progress(d, t, desc))
-    finally:
-        env.close()
+    # each worker (or this process: navigate.workers = 1, one episode, or --video) builds the env, policy and model from their files
+    setup = HumanoidSetup(env_config(ctx.cfg, spec.time_limit).model_dump(mode="json"),
+                          {nc.model: (ctx.state["model_file"], nc.model)}, {nc.model: ctx.state["policy_ref"]}, ctx.device)
+    rows, results, frames = humanoid_navigation_workers(setup, spec, nc, video=nc.video,
+                                                        progress=lambda d, t, desc: ctx.progress(d, t, desc))
     write_report(rows, results, spec, w.dir, f"{spec.name}: {nc.model}, {nc.planner_kind} planner")
     if nc.video and frames:
         from dishctl.rl.playback import write_video

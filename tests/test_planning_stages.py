@@ -2,19 +2,21 @@
 on the physics humanoid (DeepMimic walk policy, randomly initialised DISH model) writes the
 tables, plots and metrics."""
 
+import csv
 import json
 from pathlib import Path
 
 import pytest
 import torch
 
-from dishctl.config import RunConfig
+from dishctl.config import RunConfig, load_run_config
 from dishctl.errors import ArtifactError, ConfigError
 from dishctl.latent.apiae import DishModel
 from dishctl.latent.baselines import SASModel
 from dishctl.latent.config import APIAEConfig, BaselineConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.planning.config import ControllerConfig, EvaluateConfig, NavigateConfig, PlannerConfig
+from dishctl.planning.workers import HumanoidSetup
 from dishctl.sim.features import n_features, root_motion_index, root_motion_sign
 from dishctl.store import ArtifactKey, ArtifactStore
 from stages import evaluate as evaluate_stage
@@ -49,8 +51,7 @@ def no_sim(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("simulation started before the inputs were validated")
 
-    monkeypatch.setattr(evaluate_stage, "make_env", boom)
-    monkeypatch.setattr(navigate_stage, "make_env", boom)
+    monkeypatch.setattr(HumanoidSetup, "build", boom)
 
 
 def test_bad_map_is_rejected_before_simulation(tmp_path, no_sim):
@@ -129,3 +130,48 @@ def test_a_model_reading_other_features_than_the_env_reports_is_rejected_before_
             run(config(tmp_path))
         with pytest.raises(ConfigError, match="env.root_motion_steps is 2: pass --set env.root_motion_steps=3"):
             run(config(tmp_path, env={"features": "vel90_step", "root_motion_steps": 2}))
+
+
+TIMING = {"plan_seconds", "plan_ms_mean"}  # wall time of the planner: the only fields a worker count may change
+
+
+def _untimed(art):
+    """metrics.json and episodes.csv of an artifact without its timing fields."""
+    m = json.loads((art.path / "metrics.json").read_text())
+    for ep in m["episodes"]:
+        for k in TIMING & set(ep):
+            del ep[k]
+    with (art.path / "episodes.csv").open() as f:
+        rows = [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+    return m, rows
+
+
+def test_evaluate_and_navigate_in_two_workers_give_the_single_process_metrics(tmp_path, monkeypatch):
+    """The smoke profile's evaluate (3 tasks) and a 3-episode navigation, with workers = 1 (in this
+    process) and 2 (spawned workers, each building its own env, policy and model): the same metrics
+    to the digit, in episode order, under the same artifact identity."""
+    short = tmp_path / "short.yaml"
+    short.write_text((Path(__file__).parents[1] / "configs/maps/bugtrap.yaml").read_text()
+                     .replace("time_limit: 40.0", "time_limit: 1.5").replace("name: bugtrap", "name: short"))
+    smoke = Path(__file__).parents[1] / "configs/smoke.yaml"
+    arts = {}
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        cfg = load_run_config(smoke, [f"artifact_root={root}", f"evaluate.workers={workers}",
+                                      f"navigate.workers={workers}", "navigate.episodes=3", "evaluate.plots=false"])
+        store = ArtifactStore(root)
+        put_model(store, dish(), "dish", run="smoke")
+        with monkeypatch.context() as m:
+            if workers > 1:  # the episodes must run in the workers: this process builds no world
+                m.setattr(HumanoidSetup, "build", lambda *a, **k: pytest.fail("a 2-worker run built its world here"))
+            ev = evaluate_stage.run(cfg, store, policy=POLICY).artifact
+            nv = navigate_stage.run(cfg, store, map_name=str(short), policy=POLICY).artifact
+        arts[workers] = (ev, nv)
+    for one, two in zip(arts[1], arts[2]):
+        assert one.manifest["config_hash"] == two.manifest["config_hash"]  # workers: not part of the identity
+        assert _untimed(one) == _untimed(two)
+    ev_m, _ = _untimed(arts[2][0])
+    assert [(e["task"], e["episode"]) for e in ev_m["episodes"]] == [("left", 0), ("straight", 0), ("right", 0)]
+    nv_m, _ = _untimed(arts[2][1])
+    assert [e["episode"] for e in nv_m["episodes"]] == [0, 1, 2]
+    assert len({e["path_length"] for e in nv_m["episodes"]}) == 3  # three different episodes, not one thrice

@@ -12,7 +12,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field
 
-from dishctl._base import StrictModel
+from dishctl._base import EXECUTION, StrictModel
+from dishctl.pool import core_count
 from dishctl.registry import DISH, MODELS, PARTICLE, PLANNERS, TASKS
 
 ModelName = Annotated[str, MODELS.validator()]
@@ -91,6 +92,11 @@ class EvaluateConfig(StrictModel):
     controller: ControllerConfig = Field(default_factory=lambda: ControllerConfig(replan_hz=1.0), description="Controller settings (1 Hz replanning).")
     plots: bool = Field(True, description="Write plots of reference, planned and executed paths.")
     num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
+    workers: int = Field(
+        default_factory=core_count, ge=1, json_schema_extra=EXECUTION,
+        description="Worker processes running the episodes (`dishctl.pool`), each building its own env, policies and models "
+        "once, at num_threads torch threads (1: one core each); results in episode order, the same as with 1 (which runs in the stage's own process). "
+        "Default: the cores this process may use (`dishctl.pool.core_count`).")
 
 
 class EuclideanGoal(StrictModel):
@@ -156,6 +162,12 @@ class NavigateConfig(StrictModel):
     video: bool = Field(False, description="Render an mp4 with pybullet's headless camera.")
     num_threads: int = Field(1, ge=1, description="torch threads of the stage (the planner's kernels are small: on a shared CPU a second thread mostly contends).")
     video_fps: int = Field(30, gt=0, description="Video frame rate.")
+    workers: int = Field(
+        default_factory=core_count, ge=1, json_schema_extra=EXECUTION,
+        description="Worker processes running the episodes (`dishctl.pool`), each building its own env, policy and model "
+        "once, at num_threads torch threads (1: one core each); results in episode order, the same as with 1 (which runs in the stage's own process). "
+        "With `video` the episodes run in the stage's process (the frames stay where they are drawn). Default: the cores this "
+        "process may use (`dishctl.pool.core_count`).")
 
 
 class CommandPlannerConfig(StrictModel):

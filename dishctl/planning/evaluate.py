@@ -38,7 +38,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -47,11 +47,16 @@ from dishctl.latent.base import InternalModel
 from dishctl.planning.config import EvaluateConfig
 from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
 from dishctl.planning.rewards import TrackingReward
+from dishctl.planning.workers import HumanoidSetup
+from dishctl.pool import SeededPool
 from dishctl.registry import DISH, SAS, SHS, ZAZ, task_index
 
 METRICS = ("recon", "ref_true", "plan_ref", "plan_true")
 EXTRA_METRICS = ("ref_cross", "speed", "plan_ref_seg", "plan_true_seg")  # ours only: no paper value
 CROSS_WINDOW_S = 3.0  # ref_cross looks for the nearest reference point within +-this of t
+# make_plant(model key, task, seed) -> (plant, reference (R, 2), ref_dt[, history]): see `evaluate_following`
+MakePlant = Callable[[Any, str, int], tuple]
+FollowingJob = tuple[int, int, Any, str, int]  # (i, seed, model key, task, episode): `following_jobs`
 
 # The paper's Table Comp1 (averages over the three tasks) and Table Comp2 (per task), metres;
 # keyed by (model, iteration); None where the paper reports F (the humanoid kept falling).
@@ -328,38 +333,55 @@ def episode_metrics(model_name: str, task: str, episode: int, seed: int, model: 
     )  # fmt: skip
 
 
+def following_jobs(keys: Iterable[str | tuple[str, int]], cfg: EvaluateConfig) -> list[FollowingJob]:
+    """(i, seed, model key, task, episode) of every episode, in table order (models, tasks, episodes):
+    episode e of task t uses seed cfg.seed + 1000 t + e."""
+    jobs = [(cfg.seed + 1000 * task_index(task) + e, name, task, e)
+            for name in keys for task in cfg.tasks for e in range(cfg.episodes)]
+    return [(i, *j) for i, j in enumerate(jobs)]
+
+
+def following_episode(models: dict[str | tuple[str, int], InternalModel], make_plant: MakePlant, cfg: EvaluateConfig,
+                      job: FollowingJob) -> tuple[EpisodeMetrics, EpisodeResult]:
+    """One episode of `following_jobs` on a plant `make_plant` resets, and its metrics."""
+    _, seed, name, task, e = job
+    started = make_plant(name, task, seed)
+    plant, ref, ref_dt = started[:3]
+    history = started[3] if len(started) > 3 else None
+    model = models[name]
+    res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed), history)
+    m, it = row_key(name)
+    return episode_metrics(m, task, e, seed, model, res, ref_dt, cfg, iteration=it), res
+
+
+def _report(done: Iterable[tuple[int, tuple[EpisodeMetrics, EpisodeResult]]], total: int,
+            progress: Callable[[int, int, str], None] | None) -> EvaluationReport:
+    """The report of finished episodes, taken in episode order."""
+    report = EvaluationReport([])
+    for n, (_, (metrics, res)) in enumerate(done, start=1):
+        report.episodes.append(metrics)
+        report.results[(metrics.model, metrics.task, metrics.episode, metrics.iteration)] = res
+        if progress is not None:
+            progress(n, total, f"{row_label(metrics.model, metrics.iteration)}/{metrics.task}/{metrics.episode}")
+    return report
+
+
 def evaluate_following(
     models: dict[str | tuple[str, int], InternalModel],
-    make_plant: Callable[[str | tuple[str, int], str, int], tuple[Plant, np.ndarray, float]],
+    make_plant: MakePlant,
     cfg: EvaluateConfig,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> EvaluationReport:
-    """Run cfg.episodes episodes of every (model, task). A key of `models` is a model name
-    (iteration 1) or (name, iteration): one table row each.
+    """Run cfg.episodes episodes of every (model, task), one after another. A key of `models` is a
+    model name (iteration 1) or (name, iteration): one table row each.
 
     `make_plant(model_key, task, seed) -> (plant, reference (R, 2), ref_dt[, history])` resets a
     plant for the task at the start of an episode and gives the task's reference root path from
     t = 0 (at least episode_s + K_plan dt long), and optionally the frames of a lead-in before
-    t = 0 (see `HierarchicalController.run`). Episode e of task t uses seed cfg.seed + 1000 t + e.
+    t = 0 (see `HierarchicalController.run`). Seeds: `following_jobs`.
     """
-    report = EvaluationReport([])
-    total = len(models) * len(cfg.tasks) * cfg.episodes
-    done = 0
-    for name, model in models.items():
-        for task in cfg.tasks:
-            for e in range(cfg.episodes):
-                seed = cfg.seed + 1000 * task_index(task) + e
-                started = make_plant(name, task, seed)
-                plant, ref, ref_dt = started[:3]
-                history = started[3] if len(started) > 3 else None
-                res = run_following_episode(model, plant, ref, ref_dt, cfg, torch.Generator().manual_seed(seed), history)
-                m, it = row_key(name)
-                report.episodes.append(episode_metrics(m, task, e, seed, model, res, ref_dt, cfg, iteration=it))
-                report.results[(m, task, e, it)] = res
-                done += 1
-                if progress is not None:
-                    progress(done, total, f"{row_label(m, it)}/{task}/{e}")
-    return report
+    jobs = following_jobs(models, cfg)
+    return _report(((j[0], following_episode(models, make_plant, cfg, j)) for j in jobs), len(jobs), progress)
 
 
 def write_report(report: EvaluationReport, out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
@@ -442,14 +464,13 @@ def plot_following(results: list[EpisodeResult], path: str | Path, title: str = 
     return Path(path)
 
 
-def humanoid_following(
+def humanoid_plants(
     models: dict[str | tuple[str, int], InternalModel],
     env,
     policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | dict,
     cfg: EvaluateConfig,
-    progress: Callable[[int, int, str], None] | None = None,
-) -> EvaluationReport:
-    """`evaluate_following` on the physics humanoid: each episode resets `env` (a
+) -> MakePlant:
+    """The `make_plant` of `evaluate_following` on the physics humanoid: each episode resets `env` (a
     `HumanoidImitationEnv`) on the task's clip at planar pose (0, 0, 0) and a start phase drawn
     from the episode seed, and the humanoid walks `cfg.lead_in_s` under pi(a|s,h) at the task's own
     command (env.h after the reset: the l = 1 high level w^T t); the reference is then the clip's
@@ -473,7 +494,46 @@ def humanoid_following(
         plant = HumanoidPlant(env, act if model.control == "h" else None, obs, info, control=model.control)
         return plant, ref, ref_dt, history
 
-    return evaluate_following(models, make_plant, cfg, progress)
+    return make_plant
+
+
+def humanoid_following(
+    models: dict[str | tuple[str, int], InternalModel],
+    env,
+    policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | dict,
+    cfg: EvaluateConfig,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> EvaluationReport:
+    """`evaluate_following` on the physics humanoid (`humanoid_plants`), in this process."""
+    return evaluate_following(models, humanoid_plants(models, env, policy, cfg), cfg, progress)
+
+
+class _FollowingWorker:
+    """A worker's world (`HumanoidSetup.build`) and its plants, built once."""
+
+    def __init__(self, setup: HumanoidSetup, cfg: EvaluateConfig):
+        self.world, self.cfg = setup.build(cfg.num_threads), cfg
+        self.make_plant = humanoid_plants(self.world.models, self.world.env, self.world.policies, cfg)
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def _following_job(w: _FollowingWorker, job: FollowingJob) -> tuple[EpisodeMetrics, EpisodeResult]:
+    return following_episode(w.world.models, w.make_plant, w.cfg, job)
+
+
+def humanoid_following_workers(setup: HumanoidSetup, cfg: EvaluateConfig,
+                               progress: Callable[[int, int, str], None] | None = None) -> EvaluationReport:
+    """`humanoid_following` on the world of `setup` (`setup.models` keys are the rows; each drives
+    `setup.policies[key]`), its episodes in cfg.workers processes of `dishctl.pool.SeededPool`, each
+    building the world once (cfg.workers = 1, or a single episode: in this process). The report is
+    the one of a single process, episode for episode: every episode is reset from its own seed."""
+    jobs = following_jobs(setup.models, cfg)
+    timeout_s = max(600.0, 60.0 * (cfg.episode_s + cfg.lead_in_s))  # a hung worker, not a slow one
+    with SeededPool(min(cfg.workers, len(jobs)), _FollowingWorker, (setup, cfg), _following_job,
+                    timeout_s=timeout_s, label="evaluate") as pool:
+        return _report(pool.run(jobs), len(jobs), progress)
 
 
 def lead_in(env, act: Callable[[np.ndarray, np.ndarray], np.ndarray], obs: np.ndarray, info: dict, seconds: float,

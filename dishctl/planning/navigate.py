@@ -23,6 +23,8 @@ from dishctl.planning.config import NavigateConfig, PlannerConfig
 from dishctl.planning.controller import EpisodeResult, HierarchicalController, Plant
 from dishctl.planning.maps import MapSpec
 from dishctl.planning.rewards import navigation_reward
+from dishctl.planning.workers import HumanoidSetup
+from dishctl.pool import SeededPool
 from dishctl.registry import PLANNERS
 
 
@@ -168,6 +170,25 @@ def write_report(rows: list[dict], results: list[EpisodeResult], spec: MapSpec, 
     return {"metrics.json": out / "metrics.json", "episodes.csv": out / "episodes.csv", "navigate.png": png}
 
 
+def navigation_episode(model: InternalModel, env, policy: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+                       spec: MapSpec, cfg: NavigateConfig, e: int, on_start: Callable[[], None] | None = None,
+                       on_step: Callable[[float, Plant], None] | None = None) -> tuple[dict, EpisodeResult]:
+    """Episode e of `humanoid_navigation` (seed cfg.seed + e) on `env` with the map already built
+    in: its metrics row and its result. `on_start()` is called after the running start, `on_step`
+    after every control step (video frames)."""
+    from dishctl.planning.scene import HumanoidPlant
+
+    seed = cfg.seed + e
+    phase = float(np.random.default_rng(seed).random())
+    obs, info, history = running_start(env, policy, spec.start.pose, seed, phase, cfg.lead_in_s, model, spec)
+    plant = HumanoidPlant(env, policy if model.control == "h" else None, obs, info, control=model.control)
+    if on_start is not None:
+        on_start()
+    res = run_navigation_episode(model, plant, spec, cfg, torch.Generator().manual_seed(seed), on_step=on_step,
+                                 history=history)
+    return {"episode": e, "seed": seed, **navigation_metrics(res, spec)}, res
+
+
 def humanoid_navigation(
     model: InternalModel,
     env,
@@ -178,9 +199,10 @@ def humanoid_navigation(
     progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[list[dict], list[EpisodeResult], list[np.ndarray]]:
     """cfg.episodes navigation episodes of the physics humanoid on `spec` (obstacles built into
-    `env`'s scene once). Episode e starts at the map's start pose on the straight clip with a start
-    phase from seed cfg.seed + e. Returns (metrics rows, results, video frames of episode 0)."""
-    from dishctl.planning.scene import HumanoidPlant, attach_map, render_topdown
+    `env`'s scene once), in this process. Episode e starts at the map's start pose on the straight
+    clip with a start phase from seed cfg.seed + e. Returns (metrics rows, results, video frames of
+    episode 0)."""
+    from dishctl.planning.scene import attach_map, render_topdown
 
     if not env.obstacle_bodies:
         attach_map(env, spec)
@@ -188,13 +210,11 @@ def humanoid_navigation(
     every = max(1, int(round(1.0 / (env.dt * cfg.video_fps))))
     rows, results = [], []
     for e in range(cfg.episodes):
-        seed = cfg.seed + e
-        phase = float(np.random.default_rng(seed).random())
-        obs, info, history = running_start(env, policy, spec.start.pose, seed, phase, cfg.lead_in_s, model, spec)
-        plant = HumanoidPlant(env, policy if model.control == "h" else None, obs, info, control=model.control)
-        on_step = None
+        on_start = on_step = None
         if video and e == 0:
-            frames.append(render_topdown(env))
+            def on_start():
+                frames.append(render_topdown(env))
+
             counter = {"n": 0}
 
             def on_step(t, _plant, counter=counter):
@@ -202,13 +222,64 @@ def humanoid_navigation(
                 if counter["n"] % every == 0:
                     frames.append(render_topdown(env))
 
-        res = run_navigation_episode(model, plant, spec, cfg, torch.Generator().manual_seed(seed), on_step=on_step,
-                                     history=history)
-        rows.append({"episode": e, "seed": seed, **navigation_metrics(res, spec)})
+        row, res = navigation_episode(model, env, policy, spec, cfg, e, on_start, on_step)
+        rows.append(row)
         results.append(res)
         if progress is not None:
             progress(e + 1, cfg.episodes, f"navigate {spec.name}")
     return rows, results, frames
+
+
+class _NavigationWorker:
+    """A worker's world (`HumanoidSetup.build`, its only model and that model's policy) with the map built in."""
+
+    def __init__(self, setup: HumanoidSetup, spec: MapSpec, cfg: NavigateConfig):
+        from dishctl.planning.scene import attach_map
+
+        self.world, self.spec, self.cfg = setup.build(cfg.num_threads), spec, cfg
+        (key,) = self.world.models
+        self.model, self.policy = self.world.models[key], self.world.policies.get(key)
+        attach_map(self.world.env, spec)
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def _navigation_job(w: _NavigationWorker, job: tuple[int, int]) -> tuple[dict, EpisodeResult]:
+    return navigation_episode(w.model, w.world.env, w.policy, w.spec, w.cfg, job[0])
+
+
+def humanoid_navigation_workers(
+    setup: HumanoidSetup,
+    spec: MapSpec,
+    cfg: NavigateConfig,
+    video: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> tuple[list[dict], list[EpisodeResult], list[np.ndarray]]:
+    """`humanoid_navigation` on the world of `setup` (one model, driving `setup.policies` of its
+    key), its episodes in cfg.workers processes of `dishctl.pool.SeededPool`, each building the world
+    and the map once (cfg.workers = 1 or a single episode: in this process). The rows are those of a
+    single process, episode for episode. With `video` every episode runs in this process, where the
+    frames of episode 0 are drawn (shipping a 40 s episode's frames back from a worker costs more
+    than the episodes gain)."""
+    if video:
+        world = setup.build(cfg.num_threads)
+        try:
+            (key,) = world.models
+            return humanoid_navigation(world.models[key], world.env, world.policies.get(key), spec, cfg, True, progress)
+        finally:
+            world.close()
+    jobs = [(e, cfg.seed + e) for e in range(cfg.episodes)]
+    timeout_s = max(600.0, 60.0 * (spec.time_limit + cfg.lead_in_s))  # a hung worker, not a slow one
+    rows, results = [], []
+    with SeededPool(min(cfg.workers, len(jobs)), _NavigationWorker, (setup, spec, cfg), _navigation_job,
+                    timeout_s=timeout_s, label="navigate") as pool:
+        for n, (_, (row, res)) in enumerate(pool.run(jobs), start=1):
+            rows.append(row)
+            results.append(res)
+            if progress is not None:
+                progress(n, cfg.episodes, f"navigate {spec.name}")
+    return rows, results, []
 
 
 def free_run_fraction(spec: MapSpec, start_xy, back_xy, step: float = 0.02) -> float:

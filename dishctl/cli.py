@@ -342,11 +342,22 @@ def pipeline(
         store = _store(cfg)
         if dry_run:
             t = Table(title=f"pipeline plan: run {cfg.run}, L = {cfg.iterations}", box=box.SIMPLE_HEAD)
+            from stages._estimate import hms
+
             t.add_column("step", no_wrap=True)
             t.add_column("status", overflow="fold")
-            for label, what in pl.dry_run(cfg, store):
-                t.add_row(label, what)
+            t.add_column("est.", justify="right", no_wrap=True)
+            total, guessed = 0.0, False
+            for label, what, est in pl.dry_run(cfg, store):
+                if est is not None:
+                    total += est.seconds
+                    guessed = guessed or not est.measured
+                t.add_row(label, what, "" if est is None else hms(est.seconds) + ("" if est.measured else "*"))
+            t.add_row("total", "", hms(total))
             out.print(t)
+            if guessed:
+                out.print("* no finished artifact of that stage in this store has timed itself yet: the rate "
+                          "is the reference's 2-core machine's (stages/_estimate.py)")
             return
         _preflight(cfg)
 

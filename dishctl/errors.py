@@ -40,3 +40,9 @@ class NotBuiltError(DishError):
     """A stage or option whose machinery does not exist yet."""
 
     exit_code = 3
+
+
+class Unfinished(DishError):
+    """A run stopped after a step that is not finished yet (a time box): rerunning it goes on."""
+
+    exit_code = 4

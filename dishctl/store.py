@@ -273,6 +273,22 @@ def git_commit() -> str | None:
         return None
 
 
+def _extends(old: Any, new: Any) -> bool:
+    """Whether config `new` is `old` with fields added and nothing else changed, under the same
+    `config_schema`: a field added to a config model (at a default that keeps the behaviour of the
+    code before it) leaves the artifacts made before it up to date; a change meant to make them
+    stale bumps `CONFIG_SCHEMA_VERSION`, which differs here."""
+    if not isinstance(old, dict) or not isinstance(new, dict) or "config_schema" not in old:
+        return False
+
+    def covers(o: Any, n: Any) -> bool:
+        if isinstance(o, dict) and isinstance(n, dict):
+            return all(k in n and covers(v, n[k]) for k, v in o.items())
+        return bool(o == n)
+
+    return covers(old, new)
+
+
 def _cpu_seconds() -> float:
     """User + system CPU seconds of this process and of its children that have ended."""
     import resource
@@ -662,7 +678,7 @@ class ArtifactStore:
     def stale_reason(self, art: Artifact, config: Any, inputs: list[Artifact]) -> str | None:
         """Why `art` is not what `config` + `inputs` would make (None: it is up to date)."""
         config = _to_jsonable(config)
-        if art.manifest["config_hash"] != config_hash(config):
+        if art.manifest["config_hash"] != config_hash(config) and not _extends(art.manifest.get("config"), config):
             diff = _config_diff(art.manifest.get("config"), config)
             return "its config differs: " + ("; ".join(diff) if diff else "(hash only)")
         want = [(a.id, a.digest) for a in inputs]

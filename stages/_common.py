@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterator
 
 from dishctl._base import identity_dump
 from dishctl.config import CONFIG_SCHEMA_VERSION, RunConfig
-from dishctl.errors import ArtifactError, NotBuiltError, UpToDateError
+from dishctl.errors import ArtifactError, UpToDateError
 from dishctl.store import Artifact, ArtifactKey, ArtifactStore, StageWriter, register_make_command
 
 ProgressFn = Callable[..., None]
@@ -301,10 +301,6 @@ def register(stage: Stage) -> Stage:
     return stage
 
 
-def unregister(name: str) -> None:
-    _EXTRA.pop(name, None)
-
-
 def all_stages() -> dict[str, Stage]:
     """Every declared stage by name: each `stages/<module>.py` with a `STAGE`, then registered ones."""
     import stages
@@ -318,14 +314,6 @@ def all_stages() -> dict[str, Stage]:
         if isinstance(st, Stage):
             out[st.name] = st
     return {**out, **_EXTRA}
-
-
-def get_stage(name: str) -> Stage:
-    """The declared stage `name`; one that does not exist (yet) is a `NotBuiltError`."""
-    stages = all_stages()
-    if name not in stages:
-        raise NotBuiltError(f"stage {name!r} is not built yet (declared: {', '.join(stages)})")
-    return stages[name]
 
 
 def env_identity(cfg: RunConfig) -> dict[str, Any]:

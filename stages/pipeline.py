@@ -22,9 +22,10 @@ from dataclasses import dataclass
 from typing import Callable
 
 from dishctl.config import RunConfig
-from dishctl.errors import ArtifactError, ConfigError, DataError
+from dishctl.errors import ArtifactError, ConfigError, DataError, Unfinished
 from dishctl.store import ArtifactStore
 from stages._common import Opts, ProgressFn, Stage, StageResult, all_stages, make_ctx, no_progress, prepare, run_stage, status
+from stages._estimate import Estimate, estimate, measured_rates
 
 
 @dataclass(frozen=True)
@@ -73,29 +74,36 @@ def planned_steps(cfg: RunConfig) -> list[tuple[str, str, int, Opts]]:
     return [(s.label, s.stage.name, s.iteration, s.opts) for s in plan(cfg)]
 
 
-def dry_run(cfg: RunConfig, store: ArtifactStore) -> list[tuple[str, str]]:
-    """(label, what it would do) per step without running anything: 'up to date', 'run: <why>'
-    (which config keys or inputs changed, or 'new'), or 'after <id>' when an earlier step remakes
-    one of its inputs, or 'blocked: <error>' when an input is missing that no step makes."""
-    out, remade = [], set()
+def dry_run(cfg: RunConfig, store: ArtifactStore) -> list[tuple[str, str, Estimate | None]]:
+    """(label, what it would do, estimated time) per step without running anything: 'up to date', 'run:
+    <why>' (which config keys or inputs changed, or 'new'), or 'after <id>' when an earlier step remakes
+    one of its inputs, or 'blocked: <error>' when an input is missing that no step makes. The estimate
+    is the step's work over this machine's measured rate (`stages._estimate`); None when up to date."""
+    out: list[tuple[str, str, Estimate | None]] = []
+    remade: set[str] = set()
+    rates = measured_rates(store)
     for step in plan(cfg):
         key = _key_id(cfg, step)
+        opts = step.stage.opts(step.opts)
+        guess = estimate(cfg, step.stage.name, step.iteration, opts, rates)
         waits = [i for i in _input_ids(cfg, step) if i in remade]
         if waits:
-            out.append((step.label, f"run: after {', '.join(waits)} (remade by an earlier step)"))
+            out.append((step.label, f"run: after {', '.join(waits)} (remade by an earlier step)", guess))
             remade.add(key)
             continue
         ctx = make_ctx(step.stage, cfg, store, step.iteration, step.opts)
         try:
             done, why = status(ctx, prepare(ctx))
         except (ArtifactError, DataError) as exc:
-            out.append((step.label, f"blocked: {exc}"))
+            out.append((step.label, f"blocked: {exc}", guess))
             remade.add(key)
             continue
         if done is not None and step.stage.finished(ctx, done):
-            out.append((step.label, "up to date"))
+            out.append((step.label, "up to date", None))
         else:
-            out.append((step.label, f"run: {why or 'extends the finished artifact'}"))
+            if done is not None:  # extended (imitate asked for more samples): only the rest is left
+                guess = estimate(cfg, step.stage.name, step.iteration, opts, rates, previous=done)
+            out.append((step.label, f"run: {why or 'extends the finished artifact'}", guess))
             remade.add(key)
     return out
 
@@ -103,6 +111,9 @@ def dry_run(cfg: RunConfig, store: ArtifactStore) -> list[tuple[str, str]]:
 def run_pipeline(cfg: RunConfig, store: ArtifactStore, *, force: bool = False, progress: ProgressFn = no_progress,
                  on_stage: Callable[[str, StageResult], None] | None = None,
                  on_start: Callable[[str], None] | None = None) -> list[StageResult]:
+    """Run the plan's steps in order. A step that ends unfinished (imitate stopped by its time box,
+    `imitate.max_wall_s`, short of `total_samples`) ends the pipeline there, so nothing downstream is
+    made from a policy that is still training: the next call extends it and goes on."""
     results = []
     for step in plan(cfg):
         if on_start:
@@ -111,4 +122,9 @@ def run_pipeline(cfg: RunConfig, store: ArtifactStore, *, force: bool = False, p
         results.append(res)
         if on_stage:
             on_stage(step.label, res)
+        ctx = make_ctx(step.stage, cfg, store, step.iteration, step.opts)
+        prepare(ctx)
+        if not step.stage.finished(ctx, res.artifact):
+            raise Unfinished(f"pipeline: {step.label} stopped unfinished ({res.artifact.id}: "
+                             f"{step.stage.replace_reason(ctx, res.artifact)}); rerun the same command to go on")
     return results

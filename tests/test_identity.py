@@ -70,3 +70,21 @@ def test_a_profile_extends_another_and_a_variant_kind_replaces_the_one_under_it(
     bad.write_text(f"extends: {HUMANOID}\nfit_latent:\n  objective: {{kind: elbo, weight: 3}}\n")
     with pytest.raises(ConfigError, match="objective.elbo.weight"):
         load_run_config(bad)
+
+
+def test_a_field_added_later_leaves_an_artifact_current_but_a_changed_one_or_a_schema_bump_does_not(tmp_path):
+    store = ArtifactStore(tmp_path)
+    from dishctl.store import ArtifactKey
+
+    old = {"config_schema": CONFIG_SCHEMA_VERSION, "fit": {"lr": 0.001, "apiae": {"R": 1}}}
+    with store.writer(ArtifactKey("r", 1, "toy"), old) as w:
+        (w.dir / "x").write_bytes(b"1")
+    art = store.get("r/iter-1/toy")
+    added = {"config_schema": CONFIG_SCHEMA_VERSION, "fit": {"lr": 0.001, "apiae": {"R": 1, "new": 3}, "more": [1]}}
+    assert store.stale_reason(art, old, []) is None and store.stale_reason(art, added, []) is None
+    changed = {"config_schema": CONFIG_SCHEMA_VERSION, "fit": {"lr": 0.002, "apiae": {"R": 1}}}
+    assert "fit.lr" in store.stale_reason(art, changed, [])
+    removed = {"config_schema": CONFIG_SCHEMA_VERSION, "fit": {"apiae": {"R": 1}}}
+    assert store.stale_reason(art, removed, []) is not None
+    bumped = {**added, "config_schema": CONFIG_SCHEMA_VERSION + 1}
+    assert "config_schema" in store.stale_reason(art, bumped, [])

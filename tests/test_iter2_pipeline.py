@@ -13,7 +13,8 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-STAGES = [(1, "imitate"), (1, "collect-rollouts"), (1, "fit-latent-dish"), (2, "imitate"), (2, "collect-rollouts"),
+STAGES = [(1, "imitate"), (1, "collect-rollouts"), (1, "fit-latent-dish"), (1, "navigate-bugtrap-particle-dish"),
+          (2, "imitate"), (2, "collect-rollouts"),
           (2, "fit-latent-dish"), (2, "evaluate"), (2, "navigate-bugtrap-particle-dish")]
 
 
@@ -57,11 +58,12 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
     again = _dishctl(*base)
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stdout.count("up to date") == len(STAGES), again.stdout[-3000:]
-    # the L = 1 loop on the same artifacts: its first three stages are these, its evaluate and
-    # navigate at iteration 1 are still to run
+    # the L = 1 loop on the same artifacts: its first four stages are these (navigation runs at every
+    # iteration), its evaluate at iteration 1 is still to run; every step has an estimated time
     l1 = _dishctl(*base[:-2], "--dry-run")
     assert l1.returncode == 0, l1.stderr[-2000:]
-    assert l1.stdout.count("up to date") == 3 and l1.stdout.count("run:") == 2, l1.stdout[-3000:]
+    assert l1.stdout.count("up to date") == 4 and l1.stdout.count("run:") == 1, l1.stdout[-3000:]
+    assert "total" in l1.stdout and " min" in l1.stdout
 
     verify = _dishctl("artifacts", "verify", "--artifacts", str(root))
     assert verify.returncode == 0 and "0 corrupt" in verify.stdout
@@ -112,7 +114,7 @@ def test_pipeline_L2_end_to_end_up_to_date_and_reruns_what_depends_on_an_iterati
     planner = _dishctl(*base, "--set", "collect.episodes=5", "--set", "command_planner.replan_hz=2.0", "--dry-run")
     assert planner.returncode == 0, planner.stderr[-2000:]
     out = planner.stdout
-    assert out.count("up to date") == 3 and out.count("run:") == len(STAGES) - 3, out[-3000:]
+    assert out.count("up to date") == 4 and out.count("run:") == len(STAGES) - 4, out[-3000:]
     assert "command_planner" in out  # the first iteration-2 step names the changed key
     assert finished == {(l, st): json.loads((root / "e2e" / f"iter-{l}" / st / "manifest.json").read_text())["finished"]
                         for l, st in STAGES}  # nothing ran

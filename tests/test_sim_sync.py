@@ -136,3 +136,48 @@ def test_sync_every_n_cycles_lets_the_lag_build_and_then_resets_it(walk):
 def test_sync_every_cycles_is_validated():
     with pytest.raises(ValueError):
         EnvConfig(sync_every_cycles=0)
+
+
+def test_lateral_sync_carries_the_along_track_lag_and_removes_the_sideways_gap(walk):
+    """sync_axes 'lateral' (a pace arm): at each cycle start the reference moves onto the character only
+    across its own heading, so the gap left is along the reference's heading (a lag that the root term
+    keeps charging) and it is never smaller than the horizontal sync's (zero)."""
+    cfg = dict(clips=[STRAIGHT], task_h=[[0.0]], random_phase_init=False)
+    env = HumanoidImitationEnv(EnvConfig(**cfg, sync_axes="lateral"))
+    try:
+        s, info = env.reset(seed=0, options={"task": 0, "phase": 0.0})
+        import pybullet as pb
+
+        cycle, seen = env._cycle_of(env.clip_time), 0
+        for _ in range(240):
+            s, r, term, trunc, info = env.step(walk(s, info["h"]))
+            if env._cycle_of(env.clip_time) != cycle:
+                cycle = env._cycle_of(env.clip_time)
+                r_pos, r_orn = env.reference.targets(env.clip_time, env._placement)[:2]
+                c_pos = np.asarray(pb.getBasePositionAndOrientation(env.humanoid, physicsClientId=env.client)[0])
+                yaw = heading_of(r_orn)
+                d = (c_pos - r_pos)[[0, 2]]
+                lateral = abs(float(d @ np.array([math.sin(yaw), math.cos(yaw)])))
+                assert lateral < 1e-6, lateral
+                seen += 1
+            if term or trunc:
+                break
+        assert seen >= 5
+    finally:
+        env.close()
+
+
+def test_deepmimic_velocity_scales_charge_a_com_velocity_error_ten_times_harder():
+    from dishctl.sim.reward import DEEPMIMIC_VEL_SCALES, dish_reward
+
+    z3, q = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+    from dishctl.sim import layout
+
+    jvel, ee = np.zeros(28), np.zeros((4, 3))
+    joints = np.zeros(int(layout.JOINT_OFFSETS[-1] + layout.JOINT_DOFS[-1]))
+    args = (z3, q, z3, z3, joints, jvel, ee, np.array([0.1, 0.0, 0.0]),
+            z3, q, z3, z3, joints, jvel, ee, z3)
+    _, paper = dish_reward(*args)
+    _, dm = dish_reward(*args, root_vel_scale=DEEPMIMIC_VEL_SCALES["root_vel"],
+                        com_vel_scale=DEEPMIMIC_VEL_SCALES["com_vel"])
+    assert math.isclose(math.log(paper["com"]), -0.01) and math.isclose(math.log(dm["com"]), -0.1)

@@ -169,16 +169,6 @@ class ReferencePathCache:
         return out
 
 
-def env_pose(env) -> np.ndarray:
-    """Planar pose (X, Y, yaw) of the root link now."""
-    from dishctl.sim import layout
-    from dishctl.sim.features import planar_pose
-
-    ls = pb.getLinkState(env.humanoid, layout.ROOT_LINK, computeForwardKinematics=1, physicsClientId=env.client)
-    _, orn = pb.getBasePositionAndOrientation(env.humanoid, physicsClientId=env.client)
-    return planar_pose(np.asarray(ls[0]), np.asarray(orn))
-
-
 def render_topdown(env, width: int = 640, height: int = 480, distance: float = 7.0, pitch: float = -65.0) -> np.ndarray:
     """An RGB frame (H, W, 3) from a camera above and behind the humanoid (headless tiny renderer)."""
     pos, _ = pb.getBasePositionAndOrientation(env.humanoid, physicsClientId=env.client)

@@ -42,12 +42,6 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def quat_angle(q: np.ndarray) -> np.ndarray:
-    """Rotation angle in [0, pi] of unit quaternions (..., 4) -> (...)."""
-    s = np.linalg.norm(q[..., :3], axis=-1)
-    return 2.0 * np.arctan2(s, np.abs(q[..., 3]))
-
-
 def quat_log(q: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternions, (..., 3)."""
     q = np.where(q[..., 3:4] < 0.0, -q, q)  # shortest rotation

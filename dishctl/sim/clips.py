@@ -225,12 +225,3 @@ def cycle_step(clip: Clip, loop_heading: bool) -> CycleTransform:
     yaw = clip.heading_change() if (loop_heading and clip.loop) else 0.0
     # x -> R (x - a) + b
     return CycleTransform(yaw, b - quat_rotate(quat_about_y(yaw), a))
-
-
-def reference_motion(path: str | Path, grid_per_frame: int = 40, loop_heading: bool = True):
-    """The clip's reference kinematics at any time (`dishctl.sim.kinematics.ReferenceMotion`):
-    `.frame(t)` gives root pose/velocity, joint rotations/velocities, link positions, end effectors,
-    COM and its velocity; `.planar_pose(t)` the reference's (X, Y, yaw)."""
-    from dishctl.sim.kinematics import ReferenceMotion  # here: kinematics imports this module
-
-    return ReferenceMotion(str(resolve_clip_path(path)), grid_per_frame=grid_per_frame, loop_heading=loop_heading)

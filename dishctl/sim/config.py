@@ -43,9 +43,11 @@ class EnvConfig(StrictModel):
     )
     random_phase_init: bool = Field(True, description="Reference state initialisation at a uniformly random clip phase.")
     early_termination: bool = Field(True, description="End the episode when a body other than the feet touches the ground.")
-    reward: Literal["dish", "deepmimic"] = Field(
+    reward: Literal["dish", "dish_dmvel", "deepmimic"] = Field(
         "dish",
-        description="'dish': the paper's 0.3/0.2/0.15/0.15/0.2 root/pose/vel/ee/com reward; 'deepmimic': pybullet's port formula (for side-by-side comparisons).",
+        description="'dish': the paper's 0.3/0.2/0.15/0.15/0.2 root/pose/vel/ee/com reward; 'dish_dmvel': the same with "
+        "DeepMimic's velocity scales (root velocity 0.05 |dv|^2, COM exp(-10 |dv_com|^2): pace is charged); "
+        "'deepmimic': pybullet's port formula (for side-by-side comparisons).",
     )
     ee_frame: Literal["root_heading", "world"] = Field(
         "root_heading",
@@ -63,6 +65,12 @@ class EnvConfig(StrictModel):
         description="Sync the reference every this many clip cycles (1 = DeepMimic's every cycle). Not the paper's "
         "when > 1: the along-path lag a slow walker builds up within one 1.23 s cycle costs it ~0.3% of the paper's "
         "reward, so the sync forgives pace; over N cycles the lag grows N-fold and the root term pays for it.",
+    )
+    sync_axes: Literal["horizontal", "lateral"] = Field(
+        "horizontal",
+        description="What the per-cycle sync re-places: 'horizontal' = the reference's root onto the character's in "
+        "both horizontal axes (DeepMimic); 'lateral' = only across the reference's heading, so the along-track lag "
+        "of a slow walker is carried over cycles and the root term charges it (not DeepMimic's).",
     )
     sync_root_rot: bool = Field(
         False,

@@ -45,11 +45,12 @@ root-rotation failure), 'root_rot_fail', 'root_rot_err' (rad), 'collision'.
 from __future__ import annotations
 
 import collections
+import functools
 import itertools
 import math
 import os
 import sys
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -72,7 +73,7 @@ from dishctl.sim.kinematics import (
     set_pose,
     state_from_links,
 )
-from dishctl.sim.reward import deepmimic_reward, dish_reward
+from dishctl.sim.reward import DEEPMIMIC_VEL_SCALES, PAPER_VEL_SCALES, deepmimic_reward, dish_reward
 
 ENV_ID = "dish/HumanoidImitation-v0"
 _JOINTS = layout.JOINT_INDICES.tolist()
@@ -181,6 +182,9 @@ class HumanoidImitationEnv(gym.Env):
         self._rot_fail_cos = (
             None if config.root_rot_fail_deg is None else math.cos(0.5 * math.radians(config.root_rot_fail_deg))
         )
+        scales = DEEPMIMIC_VEL_SCALES if config.reward == "dish_dmvel" else PAPER_VEL_SCALES
+        self._dish_reward = functools.partial(dish_reward, root_vel_scale=scales["root_vel"],
+                                              com_vel_scale=scales["com_vel"])
 
     # ------------------------------------------------------------------ scene hooks
     def add_obstacle_bodies(self, body_ids) -> None:
@@ -276,8 +280,15 @@ class HumanoidImitationEnv(gym.Env):
         character's (pos) and turned to its heading (rot), at the current clip time."""
         c_pos, c_orn = pb.getBasePositionAndOrientation(self.humanoid, physicsClientId=self.client)
         r_pos, r_orn = self.reference.targets(self.clip_time, self._placement)[:2]
-        dyaw = heading_of(c_orn) - heading_of(r_orn) if rot else 0.0
-        self._place_outer(np.asarray(c_pos) if pos else r_pos, r_pos, dyaw)
+        r_yaw = heading_of(r_orn)
+        dyaw = heading_of(c_orn) - r_yaw if rot else 0.0
+        target = np.asarray(c_pos) if pos else r_pos
+        if pos and self.config.sync_axes == "lateral":
+            # keep the along-track lag: move the reference only across its heading (DeepMimic's x axis)
+            fwd = np.array([math.cos(r_yaw), 0.0, -math.sin(r_yaw)])
+            d = target - r_pos
+            target = r_pos + d - float(d @ fwd) * fwd
+        self._place_outer(target, r_pos, dyaw)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -433,12 +444,12 @@ class HumanoidImitationEnv(gym.Env):
         r_pos, r_orn, r_vel, r_ang_vel, r_com_vel, r_joints, r_joint_vel, r_ee_rel, r_ee_frame, r_ee_com = ref.targets(
             t, self._placement
         )
-        if self.config.reward == "dish":
+        if self.config.reward != "deepmimic":
             if self.config.ee_frame == "root_heading":
                 ee, ref_ee = ee_relative(root_pos, root_orn, L[_EE, 7:10]), r_ee_rel
             else:
                 ee, ref_ee = L[_EE, 7:10], r_ee_frame
-            reward_fn = dish_reward
+            reward_fn: Callable[..., tuple[float, dict[str, float]]] = self._dish_reward
         else:
             ee, ref_ee, reward_fn = L[_EE, 0:3], r_ee_com, deepmimic_reward
         r, terms = reward_fn(

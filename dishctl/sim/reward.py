@@ -56,11 +56,20 @@ def joint_errors(joints_sim, joints_ref, jvel_sim, jvel_ref) -> tuple[np.ndarray
     return pose, vel
 
 
+#: The velocity scales of DeepMimic's reward (SceneImitate.cpp, CalcRewardImitate): the root term's
+#: velocity error enters as 5 x 0.01 |dv|^2, the COM term is exp(-10 |dv_com|^2).
+DEEPMIMIC_VEL_SCALES = {"root_vel": 0.05, "com_vel": 10.0}
+PAPER_VEL_SCALES = {"root_vel": 0.5, "com_vel": 1.0}
+
+
 def dish_reward(
     root_pos, root_orn, root_vel, root_ang_vel, joints, joint_vel, ee, com_vel,
     ref_root_pos, ref_root_orn, ref_root_vel, ref_root_ang_vel, ref_joints, ref_joint_vel, ref_ee, ref_com_vel,
+    root_vel_scale: float = 0.5, com_vel_scale: float = 1.0,
 ) -> tuple[float, dict[str, float]]:  # fmt: skip
-    """The paper's imitation reward; returns (r, {'root','pose','vel','ee','com'} terms in [0, 1])."""
+    """The paper's imitation reward; returns (r, {'root','pose','vel','ee','com'} terms in [0, 1]).
+    root_vel_scale / com_vel_scale: the velocity errors' scales (the paper's 0.5 and 1; DeepMimic's
+    0.05 and 10 under EnvConfig.reward 'dish_dmvel')."""
     # Only the sums over joints are needed here: sum_j |dq_j|^2 and sum_j |dw_j|^2.
     d = np.minimum(np.abs(np.add.reduceat(joints * ref_joints, layout.JOINT_OFFSETS)[_SPH]), 1.0)
     ang = 2.0 * np.arctan2(np.sqrt(1.0 - d * d), d)  # (8,) spherical joint rotation errors
@@ -69,7 +78,7 @@ def dish_reward(
     d_ee = (ee - ref_ee).ravel()
     d_root = (
         0.5 * _sq(root_pos - ref_root_pos)
-        + 0.5 * _sq(root_vel - ref_root_vel)
+        + root_vel_scale * _sq(root_vel - ref_root_vel)
         + 0.5 * _rot_angle(root_orn, ref_root_orn) ** 2
         + 0.05 * _sq(root_ang_vel - ref_root_ang_vel)
     )
@@ -78,7 +87,7 @@ def dish_reward(
         "pose": math.exp(-2.0 * (float(ang @ ang) + float(dr @ dr))),
         "vel": math.exp(-0.1 * float(dv @ dv)),
         "ee": math.exp(-40.0 * float(d_ee @ d_ee)),
-        "com": math.exp(-_sq(com_vel - ref_com_vel)),
+        "com": math.exp(-com_vel_scale * _sq(com_vel - ref_com_vel)),
     }
     return sum(W_DISH[k] * v for k, v in terms.items()), terms
 

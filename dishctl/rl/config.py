@@ -118,16 +118,22 @@ class PPOConfig(StrictModel):
 class SamplerConfig(StrictModel):
     """How samples are gathered: in the learner's process, in local worker processes, or in Ray actors."""
 
+    # the backend and how it heals are EXECUTION fields: the three give the same segments for the same
+    # seeds (tests/test_rl_sampler.py), so a run started locally may go on on a Ray cluster
     backend: Literal["inline", "local", "ray"] = Field(
-        "local", description="'inline' (learner's process), 'local' (worker processes) or 'ray' (Ray actors)"
+        "local", json_schema_extra=EXECUTION,
+        description="'inline' (learner's process), 'local' (worker processes) or 'ray' (Ray actors)",
     )
     n_workers: Optional[int] = Field(None, gt=0, description="worker count; default one per core")
     envs_per_worker: int = Field(1, gt=0, description="environments stepped in lockstep by one worker")
-    ray_address: Optional[str] = Field(None, description="Ray cluster address; None starts a local Ray")
+    ray_address: Optional[str] = Field(None, json_schema_extra=EXECUTION,
+                                       description="Ray cluster address; None starts a local Ray")
     worker_timeout_s: float = Field(
-        600.0, gt=0, description="a worker silent this long while sampling is treated as dead and replaced"
+        600.0, gt=0, json_schema_extra=EXECUTION,
+        description="a worker silent this long while sampling is treated as dead and replaced",
     )
-    max_restarts: int = Field(20, ge=0, description="worker replacements allowed in one run before giving up")
+    max_restarts: int = Field(20, ge=0, json_schema_extra=EXECUTION,
+                              description="worker replacements allowed in one run before giving up")
 
     def resolved_workers(self) -> int:
         import os

@@ -25,6 +25,7 @@ from typing import Any, Callable, cast
 import numpy as np
 import torch
 
+from dishctl._base import identity_dump
 from dishctl.errors import ConfigError
 from dishctl.registry import is_deepmimic
 from dishctl.rl import checkpoint as ckpt
@@ -222,12 +223,15 @@ class _Run:
 def _check_resumable(config: ImitateConfig, latest: Path, state: dict[str, Any]) -> None:
     """Compare as configs (fields added to ImitateConfig since the checkpoint take their defaults):
     only how long to train and where the (already applied) warm start came from may differ."""
-    free = {"total_samples", "init", "max_wall_s"}
+    # what may change on resuming: the EXECUTION fields (the sample target, the time box, the sampler's
+    # backend) and the warm start's name
     try:
-        old = ImitateConfig.model_validate(json.loads(state["config"])).model_dump(exclude=free)
+        old = identity_dump(ImitateConfig.model_validate(json.loads(state["config"])))
     except ValueError as exc:
         raise ConfigError(f"resume {latest}: the checkpoint's config no longer validates ({exc})") from None
-    new = config.model_dump(exclude=free)
+    new = identity_dump(config)
+    old.pop("init", None)
+    new.pop("init", None)
     diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     if diff:
         raise ConfigError(f"resume {latest}: config differs from the checkpoint's in {diff} "

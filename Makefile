@@ -20,9 +20,9 @@ install: $(BIN)/dishctl
 demo: install
 	$(BIN)/dishctl pipeline --config configs/smoke.yaml --run smoke
 
-# ruff (lint) over the library, the stages, the benchmarks and the tests; mypy over the modules listed in pyproject.toml
+# ruff (lint) over the library, the stages, the benchmarks, the tools and the tests; mypy over the modules listed in pyproject.toml
 lint: install
-	$(BIN)/ruff check dishctl stages benchmarks tests
+	$(BIN)/ruff check dishctl stages benchmarks tests tools
 	$(BIN)/mypy
 
 test: install lint

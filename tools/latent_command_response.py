@@ -1,6 +1,6 @@
 """Does the internal model steer, and where does its long-horizon error come from?
 
-    PYTHONPATH=. .venv/bin/python benchmarks/latent_command_response.py reference/iter-1/fit-latent-dish \
+    .venv/bin/python -m tools.latent_command_response reference/iter-1/fit-latent-dish \
         [--rollouts reference/iter-1/collect-rollouts] [--episodes 0,2,31] [--checkpoint train_state.pt]
 
 On the held-out episodes of the fit (its manifest's `extra.held_out_episodes`, or --episodes) of the

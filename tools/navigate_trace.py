@@ -1,9 +1,9 @@
 """Why navigation episodes fail: per episode, the first obstacle contact against the fall, the plan in
 force at contact (its planned clearance, crash count, ESS), the commands of the last 1.5 s, and over
-all plans the planned-vs-executed root error 0.5 s and 1 s after the plan. Same env, map,
-controller and seeds as `benchmarks/navigate_ablation.py` (episode e: seed + e).
+all plans the planned-vs-executed root error 0.5 s and 1 s after the plan. The env, map and
+controller of `dishctl navigate`; episode e is seeded with --seed + e.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/navigate_trace.py --map cluttered --policy CKPT --model MODEL_PT \
+    .venv/bin/python -m tools.navigate_trace --map cluttered --policy CKPT --model MODEL_PT \
         [--episodes 6] [--seed 5000] [--set planner.temperature=100 ...] [--plans 3]
 
 `--plans N` also lists, for the first N episodes, every plan from 3 s before the first contact:
@@ -14,13 +14,11 @@ the first command and the ESS.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,7 +1,7 @@
 """Why the walker is slower than its clips: cadence, stride and foot slip, against the clips and
 against DeepMimic's own walk policy.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/gait_pace.py --checkpoint artifacts/reference/iter-2/imitate/latest.pt \
+    .venv/bin/python -m tools.gait_pace --checkpoint artifacts/reference/iter-2/imitate/latest.pt \
         [--checkpoint <another imitate checkpoint> ...] [--episodes 3] [--seconds 10] [--no-deepmimic] [--physics-hz 1200]
 
 Pace = stride length x cadence. For each clip this prints the clip's own cycle, displacement per

@@ -1,7 +1,7 @@
 """Learning curve of an imitate run from its train_log.csv: reward per step per task, episode
 length per task, and the in-loop evaluation's yaw rate at h = -1 / 0 / +1, against samples.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/imitate_curve.py artifacts/reference/iter-1/imitate/train_log.csv \
+    .venv/bin/python -m tools.imitate_curve artifacts/reference/iter-1/imitate/train_log.csv \
         --out artifacts/reference/iter-1/imitate/learning_curve.png [--mark 2031616]
 
 --mark draws a vertical line at a sample count (e.g. where a warm start's own training ended).

@@ -1,6 +1,6 @@
 """Where plan-true comes from: the planned-versus-executed error by look-ahead and by direction.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/plan_true_by_horizon.py --run reference --iter 2 \
+    .venv/bin/python -m tools.plan_true_by_horizon --run reference --iter 2 \
         [--iterations 1,2] [--episodes 5] [--policy RUN/iter-L/imitate] [--set FIELD=VALUE ...] [--openloop] [--out results.json]
 
 Runs the trajectory-following episodes of `dishctl evaluate` (the same env, lead-in, seeds, planner
@@ -40,14 +40,12 @@ from __future__ import annotations
 import argparse
 import inspect
 import json
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def split_errors(res, model_dt: float, plans=None) -> dict[str, np.ndarray]:

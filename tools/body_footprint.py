@@ -1,7 +1,7 @@
 """How far the walking humanoid's body reaches from its root, in the horizontal plane: the radius a
 map's obstacles must be inflated by (`body_radius`) for the planner's collision test to mean contact.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/body_footprint.py --policy artifacts/reference/iter-1/imitate \
+    .venv/bin/python -m tools.body_footprint --policy artifacts/reference/iter-1/imitate \
         [--commands -1.5 -1 0 1 1.5] [--episodes 4] [--seconds 10] [--json out.json]
 
 The planner predicts only the root's planar path and counts a step as crashed when that point lies
@@ -50,8 +50,8 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
 
-    from benchmarks.command_switching import _env_for
     from dishctl.rl.checkpoint import load_policy
+    from tools.command_switching import _env_for
 
     env, d = _env_for(a.policy)
     pol = load_policy(a.policy)

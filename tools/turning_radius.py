@@ -1,7 +1,7 @@
 """How tight does the humanoid turn? Turning radius of a policy under constant commands, for sizing
 the bug trap (configs/maps/bugtrap.yaml) to the humanoid rather than the unicycle.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/turning_radius.py --policy artifacts/reference/iter-1/imitate \
+    .venv/bin/python -m tools.turning_radius --policy artifacts/reference/iter-1/imitate \
         [--commands -1.5 -1 1 1.5] [--episodes 6] [--seconds 20] [--json runs/turning_radius.json]
 
 Per command h, episodes of `--seconds` from random phases (the env switches to the clip of h's sign:
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.command_switching import _env_for, _yaw_rate
+from tools.command_switching import _env_for, _yaw_rate
 
 
 def circle_fit(xy: np.ndarray) -> float:
@@ -75,7 +75,7 @@ def main() -> None:
     ap.add_argument("--commands", type=float, nargs="+", default=[-1.5, -1.0, 1.0, 1.5])
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--body-radius", type=float, default=0.45, help="the maps' body_radius (benchmarks/body_footprint.py)")
+    ap.add_argument("--body-radius", type=float, default=0.45, help="the maps' body_radius (python -m tools.body_footprint)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()

@@ -1,6 +1,6 @@
 """The walker's targets (issue 9): constant commands, and commands that jump while it walks.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/command_switching.py --policy artifacts/reference/iter-1/imitate \
+    .venv/bin/python -m tools.command_switching --policy artifacts/reference/iter-1/imitate \
         [--episodes 20] [--seconds 20] [--switch 1,3] [--continuous] [--json out.json]
 
 Constant h: `episodes` episodes of `seconds` per h in {-1, 0, +1}, random start phases (the same

@@ -1,6 +1,6 @@
 """Does the command steer? Mean yaw rate and survival under h = -1, 0, +1 for an imitate checkpoint.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/yaw_by_command.py --checkpoint runs/imitate_long/latest.pt \
+    .venv/bin/python -m tools.yaw_by_command --checkpoint runs/imitate_long/latest.pt \
         [--episodes 10] [--seconds 10] [--reference straight|paired] [--baseline]
 
 --reference straight: every episode starts from the straight clip's reference state, so any yaw

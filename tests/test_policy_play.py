@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -14,16 +11,9 @@ from dishctl.rl.deepmimic import load_actor
 from dishctl.rl.playback import episode_phases, load_policy, summarise
 from dishctl.sim.config import EnvConfig
 from stages.play import play_env_config, run_play
+from tests._port_runner import PortRunner
 
 torch.set_num_threads(1)
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "deepmimic_walk_port.py"
-
-
-def _port_module():
-    spec = importlib.util.spec_from_file_location("deepmimic_walk_port", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_walk_policy_walks_in_our_env():
@@ -84,7 +74,7 @@ def test_our_env_tracks_pybullets_port_step_by_step():
     from dishctl.sim.env import HumanoidImitationEnv
 
     actor = load_actor()
-    port = _port_module().PortRunner("humanoid3d_walk")
+    port = PortRunner("humanoid3d_walk")
     env = HumanoidImitationEnv(EnvConfig(clips=["humanoid3d_walk.txt"], task_h=[[0.0]]))
     try:
         port.reset(0.3)

@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
 from dishctl.rl.deepmimic import load_actor
+from tests._port_runner import PortRunner
 
 torch.set_num_threads(1)
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "deepmimic_walk_port.py"
 
 
 @pytest.fixture(scope="module")
 def port():
-    spec = importlib.util.spec_from_file_location("deepmimic_walk_port", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.PortRunner("humanoid3d_walk")
+    return PortRunner("humanoid3d_walk")
 
 
 def test_converted_walk_policy_walks_in_the_port(port):

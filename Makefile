@@ -1,5 +1,6 @@
 # The README's two commands: `make demo` (install everything, run the pipeline on the smoke
-# profile) and `make test` (the test suite). `.ci/run` calls `make test`.
+# profile, then the shipped reference escaping the bug trap) and `make test` (the test suite).
+# `.ci/run` calls `make test`.
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -17,8 +18,11 @@ $(BIN)/dishctl: pyproject.toml constraints.txt
 
 install: $(BIN)/dishctl
 
+# the whole loop in minutes (smoke-sized: its walker is too young to escape the trap), then one bug-trap episode of
+# the shipped DISH+ policy and model under the scratch run `demo` (artifacts/reference is only read)
 demo: install
 	$(BIN)/dishctl pipeline --config configs/smoke.yaml --run smoke
+	$(BIN)/dishctl demo
 
 # ruff (lint) over the library, the stages, the benchmarks, the tools and the tests; mypy over the modules listed in pyproject.toml
 lint: install

@@ -436,6 +436,34 @@ def play(
     _guard(go)
 
 
+@app.command()
+def demo(
+    config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,
+    video: Optional[bool] = typer.Option(None, "--video/--no-video",
+                                         help="Render navigate.mp4 (default: when the video extra, imageio, is installed)."),
+) -> None:
+    """The shipped reference (artifacts/reference, DISH+) escaping the bug trap: one navigation episode
+    under the scratch run 'demo', which reads the reference's policy and model and never writes them."""
+
+    def go() -> None:
+        import importlib.util
+
+        from stages import demo as demo_stage
+
+        cfg = load_run_config(config, None, None, None, None, root)
+        want = video if video is not None else all(importlib.util.find_spec(m) for m in ("imageio", "imageio_ffmpeg"))
+        _preflight(cfg, Path("navigate.mp4") if want else None)
+        err.print("[bold cyan]>> demo: the shipped reference escaping the bug trap[/]")
+        with captured_c_output():
+            with RichProgress() as progress:
+                res = demo_stage.run(cfg, _store(cfg), video=want, progress=progress)
+        _print_result("navigate", res)
+        if not want:
+            out.print("video: none (pip install -e '.[video]' for navigate.mp4)", markup=False)
+
+    _guard(go)
+
+
 @artifacts_app.command("ls")
 def artifacts_ls(
     config: Optional[Path] = ConfigOpt, root: Optional[Path] = RootOpt,

@@ -1,7 +1,9 @@
 """`dishctl navigate`: reach a map's goal by planning commands with the internal model.
 
 Reads: a map YAML (`--map`, bare names resolve against configs/maps/), <run>/iter-<l>/imitate and
-<run>/iter-<l>/fit-latent-<model>. Everything is validated before any simulation starts.
+<run>/iter-<l>/fit-latent-<model> (or the artifacts `--policy` and `--model-artifact` name, of any run: read as
+inputs, never written, so a scratch run can plan with the shipped reference's policy and model).
+Everything is validated before any simulation starts.
 Writes: <run>/iter-<l>/navigate-<map>-<planner>-<model>[-geodesic]/ with metrics.json, episodes.csv, the
 top-down plot navigate.png and, with --video, navigate.mp4.
 """
@@ -60,8 +62,9 @@ def _inputs(cfg: RunConfig, iteration: int, opts: Opts) -> list[Need]:
     nc = _navigate_config(cfg, opts)
     load_map(nc.map)  # a bad map fails first, before any artifact is looked up
     need = policy_need(cfg.run, iteration, opts["policy"])
-    return ([need] if need is not None else []) + [
-        Need("model", ArtifactKey(cfg.run, iteration, "fit-latent", nc.model), "fit-latent")]
+    # the model artifact of another run enters the identity through the inputs (its id and digest)
+    model = opts["model_artifact"] or ArtifactKey(cfg.run, iteration, "fit-latent", nc.model)
+    return ([need] if need is not None else []) + [Need("model", model, "fit-latent")]
 
 
 
@@ -138,6 +141,8 @@ STAGE = Stage(
                + " (default: the profile's navigate.goal_distance; another kind at its own defaults)."),
         Option("video", "--video", None, "Also render an mp4 with pybullet's camera.", Path),
         Option("policy", "--policy", help="Policy: an imitate artifact id or deepmimic:<name> (default: this iteration's)."),
+        Option("model_artifact", "--model-artifact",
+               help="Internal model: a fit-latent artifact id of --model's kind, of any run (default: this iteration's)."),
     ),
     pipeline=lambda cfg, L: _pipeline_steps(cfg, L),
 )

@@ -232,6 +232,9 @@ def resolve(store: ArtifactStore, need: Need) -> Artifact | None:
 
 def make_ctx(stage: Stage, cfg: RunConfig, store: ArtifactStore, iteration: int, opts: Opts, *,
              force: bool = False, progress: ProgressFn = no_progress) -> Ctx:
+    # every declaration registers the command that makes its artifacts with the store, so that a
+    # missing input's error names it whichever stage modules were imported before
+    all_stages()
     opts = stage.opts(opts)
     cfg = cfg.at_iteration(iteration)
     seed, device = stage_resources(cfg, stage.seed_name(opts) if stage.seed_name else None, iteration)

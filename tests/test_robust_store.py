@@ -122,6 +122,11 @@ def test_artifact_root_that_is_a_file(tmp_path):
 
 
 def test_missing_artifact_names_the_remedy(tmp_path):
+    """The remedy is the command the stage declarations registered with the store (the stage runner
+    and the CLI load them all)."""
+    from stages._common import all_stages
+
+    all_stages()
     store = ArtifactStore(tmp_path)
     _write(store, ArtifactKey("reference", 1, "imitate"), {})
     with pytest.raises(ArtifactError) as exc:
@@ -129,6 +134,29 @@ def test_missing_artifact_names_the_remedy(tmp_path):
     assert "dishctl imitate --run paper --iter 1" in str(exc.value) and "--run reference" in str(exc.value)
     with pytest.raises(ArtifactError, match="dishctl fit-latent --run paper --iter 2 --model sas"):
         store.get(ArtifactKey("paper", 2, "fit-latent", "sas"))
+
+
+def test_the_store_alone_never_imports_the_stages(tmp_path):
+    """Without the declarations registered, a missing artifact's error still names the runs that have
+    it, but no command; the library does not reach up into `stages` to find one."""
+    code = textwrap.dedent(
+        """
+        import sys
+        from dishctl.errors import ArtifactError
+        from dishctl.store import ArtifactKey, ArtifactStore
+        store = ArtifactStore(sys.argv[1])
+        with store.writer(ArtifactKey("reference", 1, "imitate"), {}) as w:
+            (w.dir / "payload.bin").write_bytes(b"abc")
+        try:
+            store.get(ArtifactKey("paper", 1, "imitate"))
+        except ArtifactError as exc:
+            print(exc)
+        print("stages imported:", any(m == "stages" or m.startswith("stages.") for m in sys.modules))
+        """)
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=REPO, capture_output=True, text=True,
+                         check=True).stdout
+    assert "--run reference" in out and "make it with" not in out, out
+    assert "stages imported: False" in out, out
 
 
 # ---------------------------------------------------------------------- two writers, two processes

@@ -32,8 +32,9 @@ lint: install
 test: install lint
 	$(BIN)/python -m pytest -q
 
+# the product benchmarks, one table of ratios with the load average (benchmarks/run.py; ~10 min on 2 cores)
 bench: install
-	$(BIN)/python benchmarks/sim_throughput.py
+	$(BIN)/python -m benchmarks.run
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -2,12 +2,12 @@
 # the character starting inside it. Planar frame: X = world x, Y = -world z, metres; yaw in
 # degrees CCW from +X seen from above.
 #
-# Sized for the humanoid (issue 14). Body: `benchmarks/body_footprint.py --policy
+# Sized for the humanoid (issue 14). Body: `python -m tools.body_footprint --policy
 # artifacts/reference/iter-1/imitate` (every link's collision AABB each control step, 4 x 10 s per
 # h in -1.5 ... 1.5): the body reaches 0.42 m from the root on average, 0.42 m across the heading and
 # 0.48 m along it (95th percentiles), so obstacles are inflated by body_radius = 0.45 m (it was 0.3,
 # and the planner let the root pass 0.3 m from a wall: the arms hit it and the walker fell).
-# Turning: `benchmarks/turning_radius.py --policy artifacts/reference/iter-1/imitate --commands -1.5
+# Turning: `python -m tools.turning_radius --policy artifacts/reference/iter-1/imitate --commands -1.5
 # -1 -0.5 0.5 1 1.5 --episodes 6 --seconds 20`: the tightest turn within the planner's range
 # (|h| <= u_bound = 1.5) is the left turn at h = -1.5, radius 0.60 m at 0.76 m/s (72 deg/s); at
 # |h| = 1, 0.89 m (left) and 1.44 m (right). A U-turn needs 2 r + 2 x 0.45 = 2.10 m (2.68 m at
@@ -15,7 +15,7 @@
 # turn round inside at any command the planner may give, and 1.1 m of free width for the body's
 # centre to walk out straight. So the only way to the goal is out through the opening, away from
 # the goal, and around an arm; turning toward the goal inside the trap (what a greedy, one-step
-# planner does) ends in a wall. For the analytic unicycle of benchmarks/planner_tasks.py (0.9 m/s,
+# planner does) ends in a wall. For the analytic unicycle of tests/test_planning_tasks.py (0.9 m/s,
 # 0.8 rad/s: r = 1.1 m) it is a trap all the more.
 name: bugtrap
 description: U-shaped trap open away from the goal; start inside, facing the opening.

@@ -102,11 +102,12 @@ def main() -> None:
             rows.append((name, episodes, walls[1], walls[N], cpus[1], cpus[N], cpus[1] / (cpus[N] / N),
                          cpus[1] / walls[1], _untimed(out[1]) == _untimed(out[N]), load, os.getloadavg()[0]))
     N = args.workers
-    print(f"{'row':9} {'eps':>3} {'wall 1':>7} {f'wall {N}':>7} {'ratio':>6} {'cpu 1':>6} {f'cpu {N}':>6} "
-          f"{'free-core ratio':>15} {'cores got':>9} {'same':>5} {'load before/after':>17}  (cores: {os.cpu_count()})")
+    # the columns up to the load average are what benchmarks/run.py reads
+    print(f"{'row':9} {'eps':>3} {'wall 1':>7} {f'wall {N}':>7} {'ratio':>6} {'same':>5} {'load before/after':>17}   "
+          f"{'cpu 1':>6} {f'cpu {N}':>6} {'free-core ratio':>15} {'cores got':>9}  (cores: {os.cpu_count()})")
     for name, eps, w1, wn, c1, cn, free, got, same, l0, l1 in rows:
-        print(f"{name:9} {eps:3d} {w1:7.1f} {wn:7.1f} {w1 / wn:5.2f}x {c1:6.1f} {cn:6.1f} {free:14.2f}x {got:9.2f} "
-              f"{str(same):>5} {l0:8.2f} / {l1:<6.2f}")
+        print(f"{name:9} {eps:3d} {w1:7.1f} {wn:7.1f} {w1 / wn:5.2f}x {str(same):>5} {l0:8.2f} / {l1:<6.2f}   "
+              f"{c1:6.1f} {cn:6.1f} {free:14.2f}x {got:9.2f}")
 
 
 def _cpu() -> float:

@@ -43,10 +43,12 @@ evaluate:
   episodes: 1
   episode_s: 3
   planner: {n_particles: 64, horizon: 10}
+  workers: 1  # a smoke episode (~0.5 CPU-s) is shorter than a worker's start-up (~4 CPU-s): in-process is faster
 
 navigate:
   episodes: 1
   planner: {n_particles: 64, horizon: 10}
+  workers: 1  # as evaluate's
 
 pipeline:
   models: [dish]

@@ -193,18 +193,21 @@ def bench_planner(timeout_s: float) -> Result:
 
 
 def bench_workers(timeout_s: float) -> Result:
-    r = _run("workers", "episode_workers.py", ["--workers", "2", "--episodes", "1", "--nav-episodes", "2",
-                                                "--nav-seconds", "4"], timeout_s)
-    pat = r"^(evaluate|navigate)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)x\s+(True|False)\s+([\d.]+) / ([\d.]+)"
+    r = _run("workers", "episode_workers.py", ["--workers", "2"], timeout_s)
+    pat = (r"^(evaluate|navigate)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)x\s+(True|False)\s+([\d.]+) / ([\d.]+)"
+           r"(?:\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)x\s+([\d.]+))?")
     found = re.findall(pat, r.output, re.M)
     r.numbers = {"rows": [dict(row=m[0], episodes=int(m[1]), wall_1_s=float(m[2]), wall_2_s=float(m[3]), ratio=float(m[4]),
-                               same_metrics=m[5] == "True", load_before=float(m[6]), load_after=float(m[7])) for m in found]}
+                               same_metrics=m[5] == "True", load_before=float(m[6]), load_after=float(m[7]),
+                               **({"cpu_1_s": float(m[8]), "cpu_2_s": float(m[9]), "free_core_ratio": float(m[10]),
+                                   "cores_got": float(m[11])} if m[8] else {})) for m in found]}
     if r.rc != 0 or not found:
         r.rows = _failed(r, "evaluate / navigate, 2 workers vs 1")
         return r
     for x in r.numbers["rows"]:
+        free = f"; with a free core per worker {x['free_core_ratio']:.2f}x" if "free_core_ratio" in x else ""
         r.rows.append(Row(x["row"], f"{x['episodes']} episodes, 2 workers vs 1 (wall)", f"{x['ratio']:.2f}x",
-                          f"1 worker {x['wall_1_s']:.1f} s, 2 workers {x['wall_2_s']:.1f} s; same metrics: "
+                          f"1 worker {x['wall_1_s']:.1f} s, 2 workers {x['wall_2_s']:.1f} s{free}; same metrics: "
                           f"{'yes' if x['same_metrics'] else 'NO'}", x["load_before"]))
     return r
 

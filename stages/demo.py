@@ -25,6 +25,7 @@ from stages._common import ProgressFn, StageResult, no_progress
 REFERENCE = "reference"
 RUN = "demo"
 MAP = "bugtrap"
+VIDEO_FPS = 15
 
 
 def reference_iteration(store: ArtifactStore, reference: str = REFERENCE) -> int:
@@ -41,7 +42,8 @@ def run(cfg: RunConfig, store: ArtifactStore, *, video: bool = False, map_name: 
     """One episode of `navigate` under the scratch run 'demo' with the reference's policy and model
     (`cfg`: the profile it plans with, configs/humanoid.yaml in the CLI; its run and episodes are the demo's)."""
     l = reference_iteration(store, reference)
-    cfg = override(cfg, {"run": RUN, "navigate.episodes": 1})
+    # a video at 15 fps: pybullet's camera costs ~0.13 s of CPU a frame, and 30 fps would add ~80 s to a demo of minutes
+    cfg = override(cfg, {"run": RUN, "navigate.episodes": 1, "navigate.video_fps": VIDEO_FPS if video else None})
     opts: dict[str, Any] = {"map_name": map_name, "policy": ArtifactKey(reference, l, "imitate").id,
                             "model_artifact": ArtifactKey(reference, l, "fit-latent", DISH).id}
     if video:  # rendered into the artifact; navigate copies it elsewhere only when asked to

@@ -102,8 +102,7 @@ def test_concurrent_actor_and_critic_steps_equal_the_sequential_update():
     spec = env_spec_of(cfg)
     facts = env_facts(spec)
     learners = [PPOLearner(facts, 1, 3, cfg.network, cfg.ppo, 5) for _ in range(2)]
-    learners[1].concurrent_update = False
-    assert learners[0].concurrent_update
+    learners[0].concurrent_update, learners[1].concurrent_update = True, False
     sampler = InlineSampler([WorkerArgs(spec, 4, i, 5, cfg.command_weights, cfg.task_ids()) for i in range(2)])
     sampler.reseed(0)
     stats = [[], []]

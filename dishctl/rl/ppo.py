@@ -119,7 +119,9 @@ class PPOLearner:
         # DeepMimic: map [val_min, val_max] to [-1, 1]; 'running' starts there and then follows the targets
         self.val_norm.set_mean_std([0.5 * (val_min + val_max)], [0.5 * (val_max - val_min)])
         self.gen = torch.Generator().manual_seed(int(seed) + 1)  # minibatch shuffles
-        self.concurrent_update = self.device.type == "cpu"  # actor and critic steps in two threads (same result)
+        # actor and critic steps in two threads (bit-identical result); off: on a loaded 2-core machine
+        # the GIL-bound small ops made it no faster (issue 38), measure before turning it on
+        self.concurrent_update = False
         self._build_optimizers()
 
     def _build_optimizers(self) -> None:
@@ -224,11 +226,11 @@ class PPOLearner:
             return acc, steps
 
         # The actor and the critics share no parameter, optimiser or generator: their step sequences
-        # are independent, so on the CPU they run at once in two threads (torch releases the GIL
-        # inside its ops) and the update takes ~max(actor, critic), not the sum. The critic thread
+        # are independent, so with `concurrent_update` (CPU) they run at once in two threads (torch
+        # releases the GIL inside its ops): the update can take ~max(actor, critic). The critic thread
         # gets the learner's torch thread count (OpenMP's is per thread): every op then computes
         # exactly what it computed in the interleaved sequential loop, bit for bit.
-        if self.concurrent_update:
+        if self.concurrent_update and self.device.type == "cpu":
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dishctl-critic", initializer=torch.set_num_threads,
                                     initargs=(torch.get_num_threads(),)) as pool:
                 critic_future = pool.submit(critic_pass)

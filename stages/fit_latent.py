@@ -62,10 +62,12 @@ def _prepare(ctx: Ctx) -> Prepared:
 
 
 def _body(ctx: Ctx, w: StageWriter) -> list[Any]:
+    from dishctl.latent.curve_csv import write_curve_csv
     from dishctl.latent.io import load_model
+    from dishctl.latent.plots import plot_curve, plot_rollouts
     from dishctl.latent.quality import quality_report
     from dishctl.latent.rollouts import read_episodes, read_windows
-    from dishctl.latent.train import fit, plot_curve, plot_rollouts, write_curve_csv
+    from dishctl.latent.train import fit
 
     fc = ctx.state["fit"]
     model = fc.model

@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from dishctl.latent.batch import Batch
 from dishctl.latent.io import load_model
-from dishctl.latent.train import Batch
 
 torch.set_num_threads(1)
 MODEL = Path(__file__).resolve().parents[1] / "artifacts" / "reference" / "iter-1" / "fit-latent-dish" / "model.pt"

@@ -12,8 +12,9 @@ import torch
 
 from dishctl.errors import DataError
 from dishctl.latent.config import APIAEConfig, FitLatentConfig
+from dishctl.latent.metrics import held_objective
 from dishctl.latent.synthetic import SyntheticSystem, make_windowsets
-from dishctl.latent.train import fit, held_objective
+from dishctl.latent.train import fit
 
 torch.set_num_threads(1)
 
@@ -95,8 +96,8 @@ def test_selection_on_the_open_loop_root_error_keeps_the_weights_that_predict_be
     """`select_on: root_err_5s`: the open-loop root error is in the curve at every N-th evaluation,
     the kept weights are those of the evaluation where it was lowest (not those of the best ELBO),
     and early stopping counts only those evaluations; the lr schedule still follows the ELBO."""
+    from dishctl.latent.metrics import open_loop_row
     from dishctl.latent.synthetic import episode_sequences
-    from dishctl.latent.train import open_loop_row
 
     train, held = data
     eps = episode_sequences(SyntheticSystem(n_x=8, seed=1), n=3, T=70)

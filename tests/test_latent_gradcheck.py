@@ -8,10 +8,10 @@ import torch
 
 import dishctl.latent.nets as nets
 from dishctl.latent.apiae import DishModel
+from dishctl.latent.batch import Batch
 from dishctl.latent.config import APIAEConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.nets import GaussianDecoder
-from dishctl.latent.train import Batch
 
 torch.set_num_threads(1)
 

@@ -12,10 +12,10 @@ import torch
 from dishctl.errors import ArtifactError, DataError, SchemaError
 from dishctl.latent.apiae import DishModel, systematic_resample
 from dishctl.latent.baselines import SASModel, SHSModel, ZAZModel
+from dishctl.latent.batch import Batch
 from dishctl.latent.config import APIAEConfig, BaselineConfig
 from dishctl.latent.io import ModelMeta, load_model
 from dishctl.latent.nets import GaussianDecoder, LocallyLinear, _GaussianNLL, _LocallyLinearStep
-from dishctl.latent.train import Batch
 
 torch.set_num_threads(1)
 META = ModelMeta("test", n_x=7, root_motion_index=[4, 0, 2], root_motion_sign=[1.0, -1.0, 1.0], n_a=5, n_h=1)
@@ -206,7 +206,7 @@ def test_fitting_a_model_on_windows_of_another_feature_set_is_refused():
 
 
 def test_sharded_step_accumulates_the_whole_batch_gradient():
-    from dishctl.latent.train import ShardedStep
+    from dishctl.latent.shards import ShardedStep
 
     model = SHSModel(BaselineConfig(), META, seed=0)  # deterministic loss: shards must add up exactly
     batch = Batch(torch.randn(6, 5, 7, generator=_gen(1)), torch.randn(6, 4, 1, generator=_gen(2)), torch.zeros(6, 4, 5))

@@ -16,12 +16,15 @@ import torch
 
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
+from dishctl.latent.batch import Batch
 from dishctl.latent.config import APIAEConfig, ElboPathObjective, FitLatentConfig
 from dishctl.latent.io import ModelMeta
+from dishctl.latent.metrics import held_objective
+from dishctl.latent.openloop import decoded_root_path
 from dishctl.latent.pathloss import det_state, held_path_metrics, path_mse, path_starts, rollout_positions
 from dishctl.latent.shards import ProcessShardedStep, ShardedStep
 from dishctl.latent.synthetic import SyntheticSystem, episode_sequences, make_windowsets
-from dishctl.latent.train import Batch, decoded_root_path, fit, held_objective
+from dishctl.latent.train import fit
 
 torch.set_num_threads(1)
 SYSTEM = SyntheticSystem(n_x=8, seed=1)

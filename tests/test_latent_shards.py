@@ -10,10 +10,10 @@ import torch
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
 from dishctl.latent.baselines import SHSModel
+from dishctl.latent.batch import Batch
 from dishctl.latent.config import APIAEConfig, BaselineConfig, FitLatentConfig
 from dishctl.latent.io import ModelMeta
 from dishctl.latent.shards import ProcessShardedStep, ShardedStep, make_step
-from dishctl.latent.train import Batch
 
 META = ModelMeta("test", n_x=7, root_motion_index=[4, 0, 2], root_motion_sign=[1.0, -1.0, 1.0], n_a=5, n_h=1)
 

@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 import torch
 
+from dishctl.latent.batch import WindowTensors
 from dishctl.latent.config import APIAEConfig, FitLatentConfig
+from dishctl.latent.metrics import evaluate
 from dishctl.latent.synthetic import SyntheticSystem, make_windowsets, open_loop_errors
-from dishctl.latent.train import WindowTensors, evaluate, fit
+from dishctl.latent.train import fit
 
 torch.set_num_threads(1)
 SYSTEM = SyntheticSystem(n_x=12, seed=0)

@@ -8,7 +8,7 @@ import pytest
 
 from dishctl.errors import ConfigError
 from dishctl.latent.io import ModelMeta
-from dishctl.latent.train import decoded_root_path, root_path
+from dishctl.latent.openloop import decoded_root_path, root_path
 from dishctl.sim.config import EnvConfig
 from dishctl.sim.env import HumanoidImitationEnv
 from dishctl.sim.features import features_from_state, is_step_motion, root_motion, step_root_motion

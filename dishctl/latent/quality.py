@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from dishctl.latent.base import InternalModel
+from dishctl.latent.batch import Batch
+from dishctl.latent.openloop import decoded_root_path
 from dishctl.latent.rollouts import EpisodeSequence
-from dishctl.latent.train import decoded_root_path
 
 
 def open_loop_root_motion(model: InternalModel, ep: EpisodeSequence, t0: int, K: int, S: int, n_particles: int,
@@ -108,8 +109,6 @@ def latent_trajectories(model: InternalModel, episodes: Sequence[EpisodeSequence
     """Per episode: the filtered latent state at every frame from K-1 on (posterior mean at the last
     frame of the window ending there), z (T-K+1, n_state), and the command applied from that frame,
     h (T-K+1,), and the episode index (int). sas'/shs' have no latent: their normalised features."""
-    from dishctl.latent.train import Batch
-
     gen = torch.Generator().manual_seed(int(seed))
     a_mean, a_std = getattr(model, "a_mean", None), getattr(model, "a_std", None)
     out: list[dict[str, Any]] = []

@@ -35,6 +35,8 @@ import torch
 
 from dishctl.errors import DataError
 from dishctl.latent.base import InternalModel
+from dishctl.latent.batch import Batch
+from dishctl.latent.pathloss import PathStarts
 
 
 class StepFn(Protocol):
@@ -126,9 +128,6 @@ def _shard_worker(conn: Any, model: InternalModel, grad: torch.Tensor, flush_den
     w), the loss of that shard and its gradient
     times w written into `grad` (flat, shared); replies (loss, stats, which parameters have a
     gradient) or ('error', text). It computes with the parent's matmul precision."""
-    from dishctl.latent.pathloss import PathStarts
-    from dishctl.latent.train import Batch
-
     torch.set_num_threads(1)
     torch.set_flush_denormal(flush_denormal)
     flags = mkldnn_matmul_flags()

@@ -174,7 +174,7 @@ def open_loop_errors(model, system: SyntheticSystem, x_mean: np.ndarray, x_std: 
     (always predicting the data mean) and 'noise' (the observation noise floor)."""
     import torch
 
-    from dishctl.latent.train import open_loop
+    from dishctl.latent.openloop import open_loop
 
     rng = np.random.default_rng(seed)
     H = held_out_commands(n, 2 * K, system.dt, rng)
@@ -205,8 +205,8 @@ def episode_sequences(system: SyntheticSystem, n: int = 6, T: int = 100, seed: i
     """Whole held-out episodes (`EpisodeSequence`, model rate) of `system` under piecewise-constant
     commands held 3-6 s, with the planar root pose integrated (Euler, as `root_path`) from the
     noiseless root motion x[0:3] of the true state; for the planner-style open-loop checks."""
+    from dishctl.latent.openloop import root_path
     from dishctl.latent.rollouts import EpisodeSequence
-    from dishctl.latent.train import root_path
 
     rng = np.random.default_rng(seed)
     h = piecewise_commands(n, T, rng, hold=hold)

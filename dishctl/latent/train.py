@@ -1,4 +1,4 @@
-"""Fitting an internal model (DISH's APIAE or a baseline) on training windows, and its diagnostics.
+"""Fitting an internal model (DISH's APIAE or a baseline) on training windows: the loop.
 
 The loop (`fit`) reads top to bottom: normalise the windows once, then per epoch shuffle, take
 optimiser steps on batches of windows (each model supplies `loss(batch)`), measure windows/s, and
@@ -6,15 +6,14 @@ every `eval_every` epochs evaluate the held-out windows (ELBO for DISH, reconstr
 with a fixed-seed generator, so curve points are comparable. The held-out objective (minus the ELBO
 for DISH, the held-out loss for the baselines) drives a reduce-on-plateau (or cosine) learning-rate
 schedule and early stopping, and the best evaluated weights are the result; `max_seconds` is only a
-guard. A resumable checkpoint is written every `checkpoint_every` epochs. Plots (`plot_*`) draw the
-training curve and open-loop model rollouts of the root path coloured by the command (the paper's
-Fig. latent c/d); the latent-space figure and the planner-style metrics are in `quality`.
+guard. A resumable checkpoint is written every `checkpoint_every` epochs. The held-out metrics are
+in `metrics`, the batches in `batch`, the resumable state in `fit_state`, the figures in `plots`,
+the curve's CSV in `curve_csv`; the latent-space figure and the planner-style metrics are in `quality`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -28,45 +27,18 @@ from torch import Tensor
 from dishctl.errors import DataError
 from dishctl.latent.apiae import DishModel
 from dishctl.latent.base import InternalModel
+from dishctl.latent.batch import Batch, WindowTensors  # noqa: F401  (Batch: benchmarks/ import it from here)
 from dishctl.latent.config import PAPER_R, FitLatentConfig
+from dishctl.latent.fit_state import FitProgress, resume, save_state
 from dishctl.latent.io import ModelMeta
+from dishctl.latent.metrics import evaluate, held_objective, open_loop_row
+from dishctl.latent.openloop import decoded_root_path, root_path, step_rows  # noqa: F401  (tools/ import them from here)
 from dishctl.latent.pathloss import PathStarts, held_path_metrics, path_starts
 from dishctl.latent.rollouts import EpisodeSequence, WindowSet
-from dishctl.latent.shards import ShardedStep, StepFn, make_step, mkldnn_matmul_flags  # noqa: F401  (ShardedStep: re-exported)
+from dishctl.latent.shards import StepFn, make_step, mkldnn_matmul_flags
 from dishctl.registry import DISH, MODELS
 
 ProgressFn = Callable[..., None]
-
-
-@dataclass
-class Batch:
-    """Normalised windows: xn (B, K, n_x), commands h (B, K-1, n_h), actions a_n (B, K-1, n_a); with
-    the 'elbo+path' objective, the path-loss starts of the step and the weight of their loss
-    (`dishctl.latent.pathloss`; DISH's `loss` adds path_weight times their path MSE)."""
-
-    xn: Tensor
-    h: Tensor
-    a_n: Tensor
-    path: PathStarts | None = None
-    path_weight: float = 0.0
-
-
-class WindowTensors:
-    """A WindowSet as normalised torch tensors (normalised once, sliced per batch)."""
-
-    def __init__(self, ws: WindowSet, model: InternalModel, device: str = "cpu"):
-        x = torch.as_tensor(ws.x, dtype=torch.float32)
-        self.xn = ((x - model.x_mean.cpu()) / model.x_std.cpu()).to(device)
-        self.h = torch.as_tensor(ws.h, dtype=torch.float32).to(device)
-        a = torch.as_tensor(ws.a, dtype=torch.float32)
-        a_mean = getattr(model, "a_mean", None)
-        self.a_n = ((a - a_mean.cpu()) / model.a_std.cpu()).to(device) if a_mean is not None else a.to(device)
-
-    def __len__(self) -> int:
-        return int(self.xn.shape[0])
-
-    def batch(self, idx: Tensor | slice) -> Batch:
-        return Batch(self.xn[idx], self.h[idx], self.a_n[idx])
 
 
 def make_model(cfg: FitLatentConfig, meta: ModelMeta, seed: int | None = None) -> InternalModel:
@@ -97,59 +69,6 @@ def _check_windows(ws: WindowSet, cfg: FitLatentConfig, what: str) -> None:
     for name in ("x", "h", "a"):
         if not np.isfinite(getattr(ws, name)).all():
             raise DataError(f"{what}: {name} holds NaN/inf")
-
-
-def evaluate(model: InternalModel, data: WindowTensors, seed: int, batch_size: int = 256,
-             **kw: Any) -> dict[str, float]:
-    """Held-out metrics averaged over `data` (window-weighted), with a generator seeded by `seed`;
-    `kw` goes to the model's `evaluate` (DISH: R, the path-integral passes)."""
-    gen = torch.Generator().manual_seed(int(seed))
-    acc: dict[str, float] = {}
-    n = len(data)
-    model.eval()
-    with torch.no_grad():
-        for i in range(0, n, batch_size):
-            b = data.batch(slice(i, i + batch_size))
-            w = b.xn.shape[0] / n
-            for k, v in model.evaluate(b, gen, **kw).items():
-                # RMS values are averaged as mean squares
-                acc[k] = acc.get(k, 0.0) + w * (v * v if "rms" in k else v)
-    model.train()
-    return {k: (math.sqrt(v) if "rms" in k else v) for k, v in acc.items()}
-
-
-def held_objective(model_kind: str, row: dict[str, float], path_loss_weight: float | None = None) -> float:
-    """The held-out quantity early stopping and the lr schedule minimise: minus the ELBO for DISH
-    (nats/window), plus `path_loss_weight` times the held-out path MSE when the fit adds the path
-    loss; the held-out training loss for the baselines (their appendix losses)."""
-    if model_kind != DISH:
-        return row["held_loss"]
-    return -row["held_elbo"] + (path_loss_weight * row["held_path_mse"] if path_loss_weight else 0.0)
-
-
-@dataclass
-class _Progress:
-    """What the fit loop must remember across a resume besides model, optimiser and generator."""
-
-    epoch: int = 0
-    elapsed: float = 0.0
-    lr: float = 0.0
-    best: float = math.inf  # best value of the selection metric so far (cfg.select_on)
-    best_epoch: int = 0
-    bad_evals: int = 0  # evaluations since the last improvement of the selection metric (early stopping)
-    bad_lr: int = 0  # evaluations since the last improvement or lr reduction (plateau schedule)
-    best_obj: float = math.nan  # best held-out objective (the lr schedule's); nan: as `best` (older checkpoints)
-    n_evals: int = 0  # evaluations so far (open_loop_every counts them)
-    bad_obj: int = 0  # evaluations since the held-out objective last improved (early_stop_on: objective)
-
-
-def _save_state(path: Path, model: InternalModel, opt: torch.optim.Optimizer, prog: _Progress,
-                curve: list[dict[str, float]], gen: torch.Generator, best_state: dict[str, Tensor] | None) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": prog.epoch, "elapsed": prog.elapsed,
-                "progress": json.dumps(prog.__dict__), "curve": json.dumps(curve), "gen": gen.get_state(),
-                "best_state": best_state or {}}, tmp)
-    tmp.replace(path)
 
 
 @contextlib.contextmanager
@@ -220,7 +139,7 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
     paths = _path_starts(cfg, model, train_episodes, episodes)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint is not None else None
-    curve, prog, best_state = _resume(ckpt, model, opt, gen, cfg)
+    curve, prog, best_state = resume(ckpt, model, opt, gen, cfg)
 
     B = min(cfg.batch_size, len(tr))
     stopped = "epochs"
@@ -245,7 +164,7 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
             _report_progress(progress, row, epoch, cfg)
             stop = _stop_reason(converged, over_time)
             if ckpt is not None and _checkpoint_due(cfg, epoch, last, stop):
-                _save_state(ckpt, model, opt, prog, curve, gen, best_state)
+                save_state(ckpt, model, opt, prog, curve, gen, best_state)
             if stop:
                 stopped = stop
                 break
@@ -253,15 +172,22 @@ def _fit(train: WindowSet, held: WindowSet, cfg: FitLatentConfig, progress: Prog
         sharded.close()  # worker processes end with the loop, however it ends
     if best_state is not None and (cfg.early_stop_patience is not None or cfg.select_on != "objective"):
         model.load_state_dict(best_state)  # the best evaluated weights, not the last
+    final = _final_evaluation(model, ho, cfg, paths[1])
+    metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))
+    return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+
+
+def _final_evaluation(model: InternalModel, ho: WindowTensors, cfg: FitLatentConfig,
+                      held_paths: PathStarts | None) -> dict[str, float]:
+    """The held-out metrics of the fitted weights (the fit's result)."""
     final = evaluate(model, ho, seed=cfg.seed + 12345)
     if model.kind == DISH and cfg.apiae.R < PAPER_R:
         # a fit at fewer passes (the authors' R = 1) is also judged at the paper's R, with the
         # adaptations run at evaluation, so that its ELBO reads beside the R = 4 fits'
         final["elbo_r4"] = evaluate(model, ho, seed=cfg.seed + 12345, R=PAPER_R)["elbo"]
-    if paths[1] is not None:
-        final.update(held_path_metrics(model, paths[1]))
-    metrics = _fit_metrics(cfg, curve, prog, stopped, final, len(train), len(ho))
-    return FitResult(model=model.cpu(), curve=curve, metrics=metrics, held=held, train=train, stopped=stopped)
+    if held_paths is not None:
+        final.update(held_path_metrics(model, held_paths))
+    return final
 
 
 def _path_starts(cfg: FitLatentConfig, model: InternalModel, train_episodes: Sequence[EpisodeSequence] | None,
@@ -304,7 +230,7 @@ def _held_out_sample(held: WindowSet, cfg: FitLatentConfig) -> WindowSet:
     return held.subset(np.sort(ho_idx))
 
 
-def _schedule_lr(opt: torch.optim.Optimizer, prog: _Progress, cfg: FitLatentConfig, epoch: int) -> None:
+def _schedule_lr(opt: torch.optim.Optimizer, prog: FitProgress, cfg: FitLatentConfig, epoch: int) -> None:
     """Set this epoch's learning rate: the cosine schedule's, else the plateau schedule's `prog.lr`."""
     if cfg.lr_schedule == "cosine":
         prog.lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
@@ -338,7 +264,7 @@ def _checkpoint_due(cfg: FitLatentConfig, epoch: int, last: bool, stop: str | No
     return bool((epoch + 1) % cfg.checkpoint_every == 0 or last or stop)
 
 
-def _fit_metrics(cfg: FitLatentConfig, curve: list[dict[str, float]], prog: _Progress, stopped: str,
+def _fit_metrics(cfg: FitLatentConfig, curve: list[dict[str, float]], prog: FitProgress, stopped: str,
                  final: dict[str, float], n_train: int, n_held: int) -> dict[str, Any]:
     """The fit's summary metrics: epochs run, why it stopped, the final held-out metrics and the median throughput."""
     wps = [r["windows_per_s"] for r in curve]
@@ -370,21 +296,6 @@ def _initial_model(train: WindowSet, cfg: FitLatentConfig, model: InternalModel 
         raise DataError(f"warm start: the model's architecture differs from this fit's config "
                         f"({str(e).splitlines()[0]})") from None
     return fresh
-
-
-def _resume(ckpt: Path | None, model: InternalModel, opt: torch.optim.Optimizer, gen: torch.Generator,
-            cfg: FitLatentConfig) -> tuple[list[dict[str, float]], _Progress, dict[str, Tensor] | None]:
-    """(curve, progress, best weights) of a resumed fit, restoring model, optimiser and generator;
-    a fresh start when there is no checkpoint."""
-    if ckpt is None or not ckpt.is_file():
-        return [], _Progress(lr=cfg.lr), None
-    st = torch.load(ckpt, map_location="cpu", weights_only=True)
-    model.load_state_dict(st["model"])
-    opt.load_state_dict(st["opt"])
-    gen.set_state(st["gen"])
-    prog = _Progress(**json.loads(st["progress"])) if "progress" in st else \
-        _Progress(epoch=int(st["epoch"]), elapsed=float(st["elapsed"]), lr=cfg.lr)
-    return json.loads(st["curve"]), prog, st.get("best_state") or None
 
 
 def _train_epoch(model: InternalModel, tr: WindowTensors, opt: torch.optim.Optimizer, sharded: StepFn,
@@ -430,18 +341,8 @@ def _improves(value: float, best: float, min_delta: float, min_delta_abs: float 
     return math.isfinite(value) and value < best - tol
 
 
-def open_loop_row(model: InternalModel, episodes: Sequence[EpisodeSequence], cfg: FitLatentConfig) -> dict[str, float]:
-    """The held-out open-loop root error at 1 s and 5 s as curve columns (held_root_err_1s/5s): starts
-    every 2 s, `cfg.open_loop_history` frames of history, a fixed seed, so points are comparable."""
-    from dishctl.latent.quality import open_loop_root_error
-
-    m = open_loop_root_error(model, episodes, cfg.open_loop_history or cfg.apiae.K, starts_every_s=2.0,
-                             n_particles=cfg.quality_particles, seed=cfg.seed + 777)
-    return {f"held_{k}": v for k, v in m.items() if k in ("root_err_1s", "root_err_5s")}
-
-
 def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentConfig, row: dict[str, float],
-                        prog: _Progress, epoch: int, best_state: dict[str, Tensor] | None,
+                        prog: FitProgress, epoch: int, best_state: dict[str, Tensor] | None,
                         episodes: Sequence[EpisodeSequence] | None = None,
                         held_paths: PathStarts | None = None) -> tuple[dict[str, Tensor] | None, bool]:
     """Add the held-out metrics to `row` (and the open-loop root error when due); keep the weights
@@ -477,143 +378,4 @@ def _evaluate_and_judge(model: InternalModel, ho: WindowTensors, cfg: FitLatentC
     return best_state, cfg.early_stop_patience is not None and bad >= cfg.early_stop_patience
 
 
-# ----------------------------------------------------------------------------- rollouts & plots
-def root_path(root_motion: np.ndarray, dt: float, pose0: np.ndarray | None = None, after_step: bool = False) -> np.ndarray:
-    """Integrate the planar root pose from root motion (T, N, 3) = (v_fwd, v_left, yaw_rate), row k
-    for step k -> k+1. Default (instantaneous root motion at frame k): (X, Y) += R(yaw) (v_fwd, v_left)
-    dt, then yaw += yaw_rate dt. `after_step` (the step-mean root motion of the '*_step' feature sets,
-    row k read at frame k+1): yaw += yaw_rate dt first, then (X, Y) += R(yaw) (v_fwd, v_left) dt, the
-    particle planner's order, exact for `dishctl.sim.features.step_root_motion`. Returns (T+1, N, 3)
-    (X, Y, yaw)."""
-    T, N, _ = root_motion.shape
-    pose = np.zeros((T + 1, N, 3)) if pose0 is None else np.repeat(np.asarray(pose0, float)[None], T + 1, 0)
-    for k in range(T):
-        X, Y, yaw = pose[k, :, 0], pose[k, :, 1], pose[k, :, 2]
-        v, vl, w = root_motion[k, :, 0], root_motion[k, :, 1], root_motion[k, :, 2]
-        yaw_next = yaw + w * dt
-        rot = yaw_next if after_step else yaw
-        c, s = np.cos(rot), np.sin(rot)
-        pose[k + 1, :, 0] = X + (c * v - s * vl) * dt
-        pose[k + 1, :, 1] = Y + (s * v + c * vl) * dt
-        pose[k + 1, :, 2] = yaw_next
-    return pose
-
-
-def step_rows(root_motion: np.ndarray, step_motion: bool) -> np.ndarray:
-    """The T rows covering steps 0..T-1 of root motion read at frames 0..T (T+1, ...): frames 0..T-1
-    for the instantaneous feature sets, frames 1..T (each the mean over the step that ends there)
-    for the step sets."""
-    return root_motion[1:] if step_motion else root_motion[:-1]
-
-
-def decoded_root_path(root_motion: np.ndarray, dt: float, step_motion: bool, pose0: np.ndarray | None = None) -> np.ndarray:
-    """`root_path` of the root motion read at frames 0..T (T+1, N, 3), each feature set in its own
-    order (`step_rows`). Returns (T+1, N, 3)."""
-    return root_path(step_rows(root_motion, step_motion), dt, pose0, after_step=step_motion)
-
-
-@torch.no_grad()
-def open_loop(model: InternalModel, x_hist: np.ndarray | Tensor, u_seq: np.ndarray | Tensor, n: int,
-              generator: torch.Generator | None = None, noise: bool = True,
-              h_hist: np.ndarray | Tensor | None = None) -> Tensor:
-    """Open-loop model rollout: n particles from `x_hist` (T, n_x), then one step per control in
-    u_seq (S, n_u). Returns the states (S+1, n, n_state)."""
-    state = model.initial_state(torch.as_tensor(x_hist, dtype=torch.float32), n, generator,
-                                **({"h_hist": torch.as_tensor(h_hist, dtype=torch.float32)} if h_hist is not None else {}))
-    u_seq = torch.as_tensor(u_seq, dtype=torch.float32)
-    out = [state]
-    for k in range(u_seq.shape[0]):
-        eps = torch.randn(n, model.n_noise, generator=generator) if (noise and model.n_noise) else None
-        state = model.step(state, u_seq[k].expand(n, -1), eps)
-        out.append(state)
-    return torch.stack(out)
-
-
-def plot_curve(curve: list[dict[str, float]], path: str | Path, title: str = "") -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = [r["epoch"] for r in curve]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    key = "train_elbo" if "train_elbo" in curve[0] else "train_loss"
-    axes[0].plot(ep, [r[key] for r in curve], label=key)
-    he = [(r["epoch"], r["held_elbo"]) for r in curve if "held_elbo" in r]
-    if he:
-        axes[0].plot(*zip(*he), "o-", label="held_elbo")
-    axes[0].set_xlabel("epoch")
-    axes[0].legend()
-    hr = [(r["epoch"], r["held_recon_rms"]) for r in curve if "held_recon_rms" in r]
-    if hr:
-        axes[1].plot(*zip(*hr), "o-")
-    axes[1].set_xlabel("epoch")
-    axes[1].set_ylabel("held-out recon RMS (fraction of std)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_rollouts(model: InternalModel, held: WindowSet, path: str | Path, h_values: list[float],
-                  seconds: float = 5.0, n_starts: int = 9, seed: int = 0, title: str = "") -> dict[str, float]:
-    """Open-loop model rollouts of the root path in the horizontal plane, coloured by a constant h
-    (paper Fig. latent c/d). Action-driven models roll out under a constant random action per path.
-    Returns the mean final yaw per h (a summary of the command's effect)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    gen = torch.Generator().manual_seed(seed)
-    steps = int(round(seconds / model.dt))
-    starts = np.linspace(0, len(held) - 1, min(n_starts, len(held))).astype(int)
-    fig, ax = plt.subplots(figsize=(6, 5.5))
-    cmap = plt.get_cmap("coolwarm")
-    summary: dict[str, float] = {}
-    hmin, hmax = min(h_values), max(h_values)
-    for hv in h_values:
-        finals = []
-        for i in starts:
-            if model.control == "h":
-                u = np.full((steps, model.n_u), hv, dtype=np.float32)
-            else:
-                rng = np.random.default_rng(seed + int(i))
-                a = held.a_mean + 0.5 * held.a_std * rng.standard_normal(held.a_mean.shape)
-                u = np.repeat(a[None].astype(np.float32), steps, 0)
-            h_hist = np.concatenate([held.h[i], held.h[i][-1:]])  # commands of the observed window
-            states = open_loop(model, held.x[i], u, 1, gen, h_hist=h_hist)  # (S+1, 1, n_state)
-            with torch.no_grad():
-                rm = model.root_motion(states.reshape(-1, model.n_state)).reshape(steps + 1, 1, 3).numpy()
-            pose = decoded_root_path(rm, model.dt, model.meta.step_motion)
-            finals.append(pose[-1, 0, 2])
-            colour = cmap((hv - hmin) / (hmax - hmin + 1e-9)) if model.control == "h" else None
-            ax.plot(pose[:, 0, 0], pose[:, 0, 1], color=colour, lw=1)
-        summary[f"final_yaw_h={hv:g}"] = float(np.mean(finals))
-        if model.control != "h":
-            break  # no command: one set of paths
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("X [m]")
-    ax.set_ylabel("Y [m]")
-    if model.control == "h":
-        sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(hmin, hmax))
-        fig.colorbar(sm, ax=ax, label="command h")
-    ax.set_title(title or f"{model.kind}: open-loop root paths, {seconds:g} s")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return summary
-
-
-def write_curve_csv(curve: list[dict[str, float]], path: str | Path) -> None:
-    keys: list[str] = []
-    for r in curve:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w") as f:
-        f.write(",".join(keys) + "\n")
-        for r in curve:
-            f.write(",".join("" if k not in r else f"{r[k]:.6g}" for k in keys) + "\n")
-
-
-__all__ = ["Batch", "WindowTensors", "make_model", "fit", "FitResult", "evaluate", "root_path", "open_loop",
-           "plot_curve", "plot_rollouts", "write_curve_csv"]
+__all__ = ["make_model", "fit", "FitResult", "matmul_precision"]

@@ -16,15 +16,13 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 import typer
 import typer.core
 from rich import box
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from dishctl.errors import DishError
-
-out = Console()
-err = Console(stderr=True)
+from dishctl.cli_common import STATE as _STATE
+from dishctl.cli_common import err, out
+from dishctl.cli_common import guard as _guard
 
 
 class _OneLineUsageErrors(typer.core.TyperGroup):
@@ -60,12 +58,11 @@ app = typer.Typer(
 )
 artifacts_app = typer.Typer(no_args_is_help=True, help="List, inspect and verify artifacts.")
 app.add_typer(artifacts_app, name="artifacts")
-from dishctl.cli_maps import maps_app  # noqa: E402  (`dishctl maps generate`; it reads _guard from here when run)
+from dishctl.cli_maps import maps_app  # noqa: E402  (`dishctl maps generate`)
 
 app.add_typer(maps_app, name="maps")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-_STATE = {"verbose": False}
 
 
 @app.callback()
@@ -86,36 +83,6 @@ SetOpt = typer.Option(None, "--set", help="Override any config field: --set ppo.
 ForceOpt = typer.Option(False, "--force", help="Redo a finished artifact; needed to replace one of a frozen run (the old one is kept until `artifacts gc`).")
 DeviceOpt = typer.Option(None, "--device", help="Torch device for learning: cpu, cuda or auto.")
 RootOpt = typer.Option(None, "--artifacts", help="Artifact root (default from config, 'artifacts').")
-
-
-def _fail(exc: DishError) -> None:
-    err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code=getattr(exc, "exit_code", 2))
-
-
-def _guard(fn: Callable[[], Any]) -> Any:
-    try:
-        return fn()
-    except DishError as exc:
-        _fail(exc)
-    except KeyboardInterrupt:
-        err.print("[yellow]interrupted[/]: finished work is kept; rerun the same command to resume")
-        raise typer.Exit(code=130) from None
-    except (typer.Exit, typer.Abort, SystemExit):
-        raise
-    except OSError as exc:  # a folder or file the user pointed at: unreadable, not a folder, disk full
-        if _STATE["verbose"]:
-            raise
-        where = f"{exc.filename}: " if exc.filename else ""
-        err.print(f"[bold red]error:[/] {escape(f'{where}{exc.strerror or exc}')}", highlight=False, soft_wrap=True)
-        raise typer.Exit(code=2) from None
-    except Exception as exc:  # noqa: BLE001  (a bug: one line for the user, the traceback with --verbose)
-        if _STATE["verbose"]:
-            raise
-        first = (str(exc).strip().splitlines() or [""])[0][:300]
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(first)} (rerun with --verbose for the traceback)",
-                  highlight=False, soft_wrap=True)
-        raise typer.Exit(code=1) from None
 
 
 @contextmanager

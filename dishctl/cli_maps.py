@@ -36,7 +36,7 @@ def generate(
     force: bool = typer.Option(False, "--force", help="Overwrite a file of the same name with other content."),
 ) -> None:
     """Write seeded obstacle fields as map YAML, each checked feasible for the walker first."""
-    from dishctl.cli import _guard, out
+    from dishctl.cli_common import guard, out
 
     def go() -> None:
         from dishctl.configio import override
@@ -59,4 +59,4 @@ def generate(
             out.print(f"wrote {path}: {n} obstacle{'' if n == 1 else 's'}, route {f.route_length:.1f} m for the walker"
                       + (f" (draw {gen.attempts})" if gen.attempts > 1 else ""), highlight=False, soft_wrap=True)
 
-    _guard(go)
+    guard(go)

@@ -62,7 +62,7 @@ class _ObstacleBase(StrictModel):
 
     def build(self, client: int) -> list[int]:
         """Create the obstacle as static pybullet bodies in `client`; returns their ids."""
-        from dishctl.planning.scene import static_box, static_cylinder
+        from dishctl.planning.bodies import static_box, static_cylinder  # pybullet only when a scene is built
 
         return ([static_box(client, X, Y, yaw, lx, ly, self.height) for X, Y, lx, ly, yaw in self.boxes()]
                 + [static_cylinder(client, X, Y, r, self.height) for X, Y, r in self.circles()])

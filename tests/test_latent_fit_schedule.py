@@ -170,16 +170,16 @@ def test_a_fit_at_fewer_passes_also_reports_its_held_out_elbo_at_the_papers_r(da
 def test_the_card_and_the_report_read_the_r4_elbo_under_its_own_heading():
     from types import SimpleNamespace
 
-    from dishctl.report import _elbo_r4
+    from dishctl.report.training import elbo_r4
     from stages.fit_latent import _at_r4, _first_pass
 
     def art(R, **m):
         return SimpleNamespace(metrics={"held_elbo": -20.0, **m},
                                manifest={"config": {"fit_latent": {"apiae": {"R": R}}}})
 
-    assert _elbo_r4(art(4)) == -20.0  # an R = 4 fit's own held-out ELBO
-    assert _elbo_r4(art(1)) is None  # an R = 1 fit's bound is not shown as the R = 4 one
-    assert _elbo_r4(art(1, held_elbo_r4=-9.0)) == -9.0
+    assert elbo_r4(art(4)) == -20.0  # an R = 4 fit's own held-out ELBO
+    assert elbo_r4(art(1)) is None  # an R = 1 fit's bound is not shown as the R = 4 one
+    assert elbo_r4(art(1, held_elbo_r4=-9.0)) == -9.0
     assert _at_r4({"held_elbo_r4": -9.0}) == "; -9.00 at R = 4, the adaptations run at evaluation"
     assert _at_r4({"held_elbo": -20.0}) == ""
     # the first pass's bound is named beside an R = 4 fit's, and not repeated for an R = 1 fit's own

@@ -191,6 +191,7 @@ def test_report_lineage_does_not_call_a_fit_continued_from_itself_stale(tmp_path
     """A fit warm-started from its own earlier version (`--init <its own id> --force`) replaces that version:
     the lineage names it as its own earlier version, not as a stale input; any other changed input still is."""
     from dishctl.report import Report
+    from dishctl.report.lineage import lineage_section
 
     store = ArtifactStore(tmp_path)
     key = ArtifactKey(run="main", iteration=1, stage="fit-latent", variant="dish")
@@ -207,7 +208,7 @@ def test_report_lineage_does_not_call_a_fit_continued_from_itself_stale(tmp_path
     rep = Report(store, "main")
     assert rep.stale_inputs(art) == []
     rep.used[key.id] = art
-    row = next(ln for ln in rep.lineage() if ln.startswith(f"| `{key.id}`"))
+    row = next(ln for ln in lineage_section(rep) if ln.startswith(f"| `{key.id}`"))
     assert f"{key.id} ({first.digest[:12]}, its own earlier version)" in row and row.rstrip(" |").endswith("current")
     with store.writer(ArtifactKey(run="main", iteration=1, stage="collect-rollouts"), {"r": 2}, force=True) as w:
         (w.dir / "rollouts.h5").write_bytes(b"new data")

@@ -69,7 +69,9 @@ def torch_load_problem(path: str | Path, what: str, exc: BaseException) -> str:
         is_zip = zipfile.is_zipfile(path)
     except OSError as os_exc:
         return f"{what} unreadable ({os_exc.strerror or type(os_exc).__name__})"
-    if is_zip and isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in str(exc):
+    # torch's weights-only unpickler raises UnpicklingError for any global it does not allow (its wording
+    # varies: "Unsupported global", "unsupported GLOBAL ... is blocked"); a damaged archive fails otherwise
+    if is_zip and isinstance(exc, pickle.UnpicklingError):
         return (f"refused to load {what}: it holds Python objects besides tensors, and loading those could run "
                 "code (dishctl writes and reads tensor-only files); it was not made by dishctl or has been altered")
     return (f"{what} is corrupt or truncated (not a readable torch file, {size}); "

@@ -1,24 +1,25 @@
 """The product benchmarks in one run, one table of ratios (`make bench`).
 
-    .venv/bin/python -m benchmarks.run [--out FILE] [--only sim,ppo,fit,planner,workers] [--budget-s 600]
+    .venv/bin/python -m benchmarks.run [--out FILE] [--only sim,fit,planner,workers,ppo] [--budget-s 600]
 
 Each benchmark is its own script in this folder, run here as a subprocess with small settings (the
 commands are printed in the report) so that all of them fit in about 10 minutes on 2 cores:
 
   sim      sim_throughput.py    our env against pybullet's DeepMimic port and bare stepSimulation
-  ppo      ppo_throughput.py    the imitate loop against the bare env in the same processes (1 and 2
-                                workers), and against Stable-Baselines3's PPO (optional peer)
   fit      latent_throughput.py the APIAE fit step against the naive port of the authors' graph
   planner  planner.py           the particle planner against pytorch-mppi (optional peer), also with
                                 the same folded dynamics given to both
   workers  episode_workers.py   evaluate and navigate with 2 workers against 1 (wall, same metrics)
+  ppo      ppo_throughput.py    the imitate loop against the bare env in the same processes (1 and 2
+                                workers), and against Stable-Baselines3's PPO (optional peer)
 
 Every ratio is against a baseline measured in the same run by the same script; absolute rates
 differ between machines, so each row carries the 1-minute load average at its start (other
 processes share the cores and move the ratios). A peer that is not installed, a benchmark that
-fails or runs past its share of the budget gives a row that says so. The table and the raw
-numbers (each script's parsed results and its output) go to `--out`, by default
-~/.cache/dishctl/bench-<UTC time>.md, outside the repository.
+fails or runs past its share of the budget (what is left of --budget-s, shared by the benchmarks
+still to run) gives a row that says so. The table and the raw numbers (each script's parsed
+results and its output) go to `--out`, by default ~/.cache/dishctl/bench-<UTC time>.md, outside
+the repository.
 """
 
 from __future__ import annotations
@@ -212,9 +213,10 @@ def bench_workers(timeout_s: float) -> Result:
     return r
 
 
-#: name -> (function, its share of the budget)
-BENCHMARKS = {"sim": (bench_sim, 0.10), "ppo": (bench_ppo, 0.40), "fit": (bench_fit, 0.15),
-              "planner": (bench_planner, 0.10), "workers": (bench_workers, 0.25)}
+#: name -> (function, its share of the budget), in the order they run; time a benchmark leaves
+#: unused goes to the ones after it (the PPO loop, last, is the longest)
+BENCHMARKS = {"sim": (bench_sim, 0.10), "fit": (bench_fit, 0.15), "planner": (bench_planner, 0.10),
+              "workers": (bench_workers, 0.25), "ppo": (bench_ppo, 0.40)}
 
 
 def table(results: list[Result]) -> str:
@@ -259,12 +261,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown benchmark {unknown[0]!r} (one of {', '.join(BENCHMARKS)})")
     started = dt.datetime.now(dt.timezone.utc)
     out = args.out or Path.home() / ".cache" / "dishctl" / f"bench-{started:%Y%m%dT%H%M%SZ}.md"
-    share = sum(BENCHMARKS[n][1] for n in names)
+    names = [n for n in BENCHMARKS if n in names]
     t0, results = time.perf_counter(), []
-    for name in names:
+    for i, name in enumerate(names):
         fn, part = BENCHMARKS[name]
-        print(f"{name} ...", file=sys.stderr, flush=True)
-        results.append(fn(args.budget_s * part / share))
+        left = args.budget_s - (time.perf_counter() - t0)
+        timeout = max(30.0, left * part / sum(BENCHMARKS[n][1] for n in names[i:]))
+        print(f"{name} (at most {timeout:.0f} s) ...", file=sys.stderr, flush=True)
+        results.append(fn(timeout))
     wall = time.perf_counter() - t0
     print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)

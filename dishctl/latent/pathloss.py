@@ -3,7 +3,7 @@
 The APIAE ELBO spends the 3-D latent on reconstructing all n_x features of a 1 s window; the
 planner reads only the root's planar path, seconds ahead. Issue 12 measured the gap: the
 reference DISH model predicts the root 1.02 m off at 5 s, where shs' is 0.42 m off, and
-`benchmarks/latent_path_probe.py` showed that the same 3-D latent and dynamics class reach
+the removed `benchmarks/latent_path_probe.py` (4727b8b) showed that the same 3-D latent and dynamics class reach
 0.46-0.51 m when the inference and the dynamics are trained for the path too, with the ELBO kept
 in the loss. This module is that term, inside `fit-latent`:
 

@@ -24,10 +24,10 @@ l = 1 command w^T t. `reference: env` follows the env's own placement (the imita
 target, re-placed on the character's position at each cycle start, its heading never): up to a
 cycle old, it starts off the character, and the plans saturate h and overshoot (left task:
 plan-ref 0.54 m against 0.17 m, h at the clamp 35% of the time against 5%; on the straight task
-both episodes failed; benchmarks/commander_reference.py). `synced` re-places it on the character's
+both episodes failed; the removed benchmarks/commander_reference.py, 04cf27b). `synced` re-places it on the character's
 position at the replanning but keeps the env's heading (in between: 0.27 m, 32%).
 
-Cost (benchmarks/planner_sampling.py): a replanning is the reference path (cached by time, so only
+Cost (docs/results.md 4(i)): a replanning is the reference path (cached by time, so only
 the newest second is computed), the model's inference of z_1 from the last `history_steps` frames
 and the particle filter; at 1 Hz and 30 Hz control that is one plan per 30 env steps.
 """

@@ -152,7 +152,7 @@ class NavigateConfig(StrictModel):
         "(tens of m^2) collapses the weights within a few steps and resampling turns greedy "
         "(the analytic unicycle on the bug trap: 1/3 escapes at lambda = 1, 10/10 at 10, 30 and 100). On the humanoid the collapsed weights "
         "make each plan's first command one particle's exploration noise: h swings between the +-1.5 bounds from one 4 Hz plan to the next, "
-        "the walker strays into the inflated obstacles and falls (iteration-2 policy and model, benchmarks/navigate_ablation.py, 10 seeds: "
+        "the walker strays into the inflated obstacles and falls (iteration-2 policy and model, docs/results.md 4(g), 10 seeds: "
         "bug trap 0-3/10 at lambda = 1, 9/10 at 30, 10/10 at 100, 19/20 more seeds at 100; clutter 0/10, 5/10, 4/10, 6/20).",
     )
     controller: ControllerConfig = Field(
@@ -181,7 +181,7 @@ class CommandPlannerConfig(StrictModel):
         description="Planner settings inside sampling. 128 particles (not the paper's 1024): on the same 41 planning problems from "
         "iteration-2 sampling (reference policy and DISH model of artifacts/reference/iter-1, 3 seeds each) the plan-ref RMS was "
         "3.508 / 3.513 / 3.524 m at 1024 / 256 / 128 particles (s.e. 0.09 m) for 36 / 23 / 21 CPU-ms a plan "
-        "(benchmarks/planner_sampling.py); n_infer 32 (the training L) resampled to n_particles; h bounded to the +-1.5 the "
+        "(docs/results.md 4(i)); n_infer 32 (the training L) resampled to n_particles; h bounded to the +-1.5 the "
         "rollouts were collected with.",
     )
     replan_hz: float = Field(1.0, gt=0, description="Replanning rate in Hz inside sampling (paper: 1 for trajectory following); the first planned command is held in between.")
@@ -192,7 +192,7 @@ class CommandPlannerConfig(StrictModel):
         "for the clip's curvature from where the character is. 'synced': on the character's position with the heading the "
         "env gives the clip (DeepMimic's cycle-start sync, position only, done at the replanning). 'env': the env's own "
         "placement, re-placed on the character only at cycle starts (before 2026-12-17). On the iteration-1 reference "
-        "policy and model (2 x 20 s per task, benchmarks/commander_reference.py), left / straight / right: plan-ref "
+        "policy and model (2 x 20 s per task, git show 04cf27b:benchmarks/commander_reference.py), left / straight / right: plan-ref "
         "0.17 / 0.46 / 0.10 m, h at the +-1.5 clamp 5 / 2 / 2% of the time with 'walker' (but the heading drifts from the "
         "clip's where the model's and the policy's turn rates differ: +52 / -9 / -38 deg/s against +45 / -2 / -43); "
         "0.27 / 0.58 / 0.54 m, 32 / 18 / 30% with 'synced'; 0.54 / 1.06 / 0.52 m, 35 / 38 / 40% and 2 of 2 straight "

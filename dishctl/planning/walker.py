@@ -5,7 +5,7 @@ One config model both the path checks (`dishctl.planning.paths`) and the map gen
 mean the same thing in both. Defaults are the reference walker's measurements (iteration 1,
 artifacts/reference/README.md): yaw rates +54 / -2 / -41 deg/s at h = -1 / 0 / +1 at 0.80 m/s, so
 turning radii v / omega of 0.85 m (left, h = -1) and 1.12 m (right, h = +1); its body reaches
-0.45 m from the root (configs/maps/bugtrap.yaml, `benchmarks/body_footprint.py`).
+0.45 m from the root (configs/maps/bugtrap.yaml, `python -m tools.body_footprint`).
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """MODEL_CARD.md of an imitate artifact: what the policy is, how it was made, its non-default PPO
 settings and its learning curve (block means of train_log.csv), read from the folder's own files.
 
-Written by the `imitate` stage when an artifact completes and by
-`benchmarks/export_imitate_reference.py` when a training folder is exported.
+Written by the `imitate` stage when an artifact completes.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Running a learned pi(a|s,h) under fixed commands: survival, reward and yaw rate per episode.
 
-Used by `benchmarks/yaw_by_command.py` and by `dishctl play`: the check that the command steers
+Used by `python -m tools.yaw_by_command` and by `dishctl play`: the check that the command steers
 (left turn = positive yaw rate; DESIGN conventions).
 """
 

@@ -27,13 +27,16 @@ POLICY = "deepmimic:humanoid3d_walk"
 META = ModelMeta("vel90", n_features("vel90"), root_motion_index("vel90").tolist(), root_motion_sign("vel90").tolist())
 
 
-def snapshot(root: Path) -> dict[str, tuple[str, int, int]]:
-    """(sha256, bytes, mtime in ns) of every file and folder under `root`: any write shows."""
+def snapshot(root: Path, skip: frozenset[Path] = frozenset()) -> dict[str, tuple[str, int, int]]:
+    """(sha256, bytes, mtime in ns) of every file under `root`, and every folder: any write shows.
+    skip: folders left out (a run being made in place by someone else, not by the code under test)."""
     out = {}
     for p in sorted(root.rglob("*")):
+        if any(p == s or s in p.parents for s in skip):
+            continue
         st = p.stat()
-        digest = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-        out[str(p.relative_to(root))] = (digest, st.st_size if p.is_file() else 0, st.st_mtime_ns)
+        out[str(p.relative_to(root))] = (hashlib.sha256(p.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns) \
+            if p.is_file() else ("dir", 0, 0)
     return out
 
 
@@ -75,7 +78,10 @@ def test_demo_plans_with_the_shipped_reference_and_changes_none_of_it(tmp_path):
     root = tmp_path / "a"
     root.mkdir()
     os.symlink(REFERENCE, root / "reference")  # the real files, read where they are
-    before = snapshot(REFERENCE)
+    # a pipeline remaking the reference in place (its .partial-* and .replaced/ folders, which never ship) is
+    # left out as it stands now; any other write, a new .partial-* folder included, shows
+    busy = frozenset(p for p in REFERENCE.glob("iter-*/.*") if p.is_dir())
+    before = snapshot(REFERENCE, busy)
     cfg = load_run_config(REPO / "configs/humanoid.yaml", [f"artifact_root={root}"])
     res = demo.run(cfg, ArtifactStore(root), map_name=str(short_map(tmp_path)))
 
@@ -89,7 +95,7 @@ def test_demo_plans_with_the_shipped_reference_and_changes_none_of_it(tmp_path):
     assert art.manifest["seed"] == ref_nav["seed"]
     assert json.loads((art.path / "metrics.json").read_text())["episodes"][0]["seed"] == ref_nav["seed"]
     assert (art.path / "navigate.png").is_file() and f"plot: {art.path / 'navigate.png'}" in res.summary["lines"]
-    assert snapshot(REFERENCE) == before
+    assert snapshot(REFERENCE, busy) == before
 
 
 def test_demo_falls_back_to_iteration_1_of_the_reference(tmp_path):

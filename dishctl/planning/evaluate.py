@@ -447,15 +447,27 @@ def plot_following(results: list[EpisodeResult], path: str | Path, title: str = 
         if r.reference is not None:
             m = int(round((r.duration + 5.0) / r.info.get("ref_dt", 0.1))) + 1
             ax.plot(r.reference[:m, 0], r.reference[:m, 1], "k--", lw=1.5, label="reference")
-        for i, pr in enumerate(r.plans):
-            ax.plot(pr.path[:, 0], pr.path[:, 1], color="tab:orange", lw=0.8, alpha=0.7, label="planned" if i == 0 else None)
-        ax.plot(r.poses[:, 0], r.poses[:, 1], color="tab:blue", lw=2, label="executed")
-        if r.fell:
-            ax.plot(*r.poses[-1, :2], "rx", ms=10, mew=2, label=f"fell at {r.fall_time:.1f} s")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("X [m]")
-        ax.set_ylabel("Y [m]")
-        ax.grid(alpha=0.3)
+        draw_episode(ax, r, lw=0.8, alpha=0.7)
+    return save_panels(fig, axes, path, title)
+
+
+def draw_episode(ax, r: EpisodeResult, lw: float, alpha: float) -> None:
+    """One episode's planned paths (every replanning), executed path and fall mark on a top-down panel."""
+    for i, pr in enumerate(r.plans):
+        ax.plot(pr.path[:, 0], pr.path[:, 1], color="tab:orange", lw=lw, alpha=alpha, label="planned" if i == 0 else None)
+    ax.plot(r.poses[:, 0], r.poses[:, 1], color="tab:blue", lw=2, label="executed")
+    if r.fell:
+        ax.plot(*r.poses[-1, :2], "rx", ms=10, mew=2, label=f"fell at {r.fall_time:.1f} s")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.grid(alpha=0.3)
+
+
+def save_panels(fig, axes, path: str | Path, title: str) -> Path:
+    """The legend of the first panel, the title, and the figure written to `path` (closed)."""
+    import matplotlib.pyplot as plt
+
     axes[0][0].legend(fontsize=8, loc="best")
     fig.suptitle(title)
     fig.tight_layout()

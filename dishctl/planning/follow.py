@@ -30,8 +30,10 @@ from dishctl.planning.evaluate import (
     TRUE_PATH_METRICS,
     EpisodeMetrics,
     EvaluationReport,
+    draw_episode,
     episode_metrics,
     run_following_episode,
+    save_panels,
 )
 from dishctl.planning.follow_config import FollowConfig
 from dishctl.planning.maps import MapSpec
@@ -196,19 +198,6 @@ def plot_path_following(results: list[EpisodeResult], path: str | Path, title: s
             draw_map(ax, world)
         if r.reference is not None:
             ax.plot(r.reference[:, 0], r.reference[:, 1], "k--", lw=1.5, label="reference")
-        for j, pr in enumerate(r.plans):
-            ax.plot(pr.path[:, 0], pr.path[:, 1], color="tab:orange", lw=0.6, alpha=0.6, label="planned" if j == 0 else None)
-        ax.plot(r.poses[:, 0], r.poses[:, 1], color="tab:blue", lw=2, label="executed")
-        if r.fell:
-            ax.plot(*r.poses[-1, :2], "rx", ms=10, mew=2, label=f"fell at {r.fall_time:.1f} s")
+        draw_episode(ax, r, lw=0.6, alpha=0.6)
         ax.set_title(f"episode {i}", fontsize=9)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("X [m]")
-        ax.set_ylabel("Y [m]")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8, loc="best")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_panels(fig, axes, path, title)
